@@ -16,8 +16,12 @@ timed). Timed, interleaved round by round, median over the rounds:
                         (``kullback_corrected_batch_kernel``, noise sd included);
 * ``batch_kullback``    ``get_estimator("kullback").estimate_batch`` on the batch: the
                         full host path (checks, window, noise, charge, misfire test
-                        with its running median, kernel, statuses, Estimate records)
-                        over the batch; the same estimates as ``est_kullback``;
+                        with its running median, kernel, statuses) over the batch in
+                        one compiled pass, returning the ``EstimateBatch`` columns (PPP,
+                        status, fit per cycle); the same estimates as ``est_kullback``;
+* ``batch_records``     the same call, then one ``Estimate`` record per cycle built from
+                        the columns (``list(...)``, what ``ionspark estimate`` does
+                        with them);
 * ``est_<name>``        ``get_estimator(name).estimate`` per cycle, the full host path
                         (checks, window, noise, misfire test, estimate, status),
                         for kullback-raw, kullback, lsq2 and lsq3 (the least-squares
@@ -25,9 +29,10 @@ timed). Timed, interleaved round by round, median over the rounds:
 
 Numba compile time is excluded (warm-up first); threads are limited to one.
 Figures are medians in wall time and in this thread's CPU time (the speed-ups
-use CPU time). The goal line checks issue #4's goal for ``kullback``: <= 5 us
-per estimate in a batch (``batch_kullback``, CPU time). The last line is a
-JSON object with the figures.
+use CPU time), with the range of the CPU time over the rounds. The goal line
+checks issue #4's goal for ``kullback``: <= 5 us per estimate in a batch
+(``batch_kullback``, CPU time). The last line is a JSON object with the
+figures.
 """
 
 from __future__ import annotations
@@ -106,6 +111,8 @@ def main() -> None:
         "corrected_batch": (lambda: kb.kullback_corrected_batch_kernel(
             TH, ion, i0, lone, params, out), n),
         "batch_kullback": (lambda: get_estimator("kullback").estimate_batch(TH, ion, sa, rpm), n),
+        "batch_records": (lambda: list(get_estimator("kullback").estimate_batch(TH, ion, sa, rpm)),
+                          n),
         "est_kullback-raw": (per_estimate("kullback-raw", range(n)), n),
         "est_kullback": (per_estimate("kullback", range(n)), n),
         "est_lsq2": (per_estimate("lsq2", lsq_rows), len(lsq_rows)),
@@ -130,17 +137,22 @@ def main() -> None:
     base = us_cpu["direct_numpy"]
     print(f"{n} plant buffers (saab, {RPM:.0f} rpm, SA 5-35 deg BTDC), "
           f"median of {args.repeats} rounds")
-    print(f"{'method':20s} {'us/est wall':>12s} {'us/est CPU':>11s} {'CPU vs direct':>14s}")
+    print(f"{'method':20s} {'us/est wall':>12s} {'us/est CPU':>11s} {'CPU range':>19s} "
+          f"{'CPU vs direct':>14s}")
     for k in cases:
-        print(f"{k:20s} {us[k]:12.2f} {us_cpu[k]:11.2f} {base / us_cpu[k]:13.1f}x")
+        span = f"{min(cpu[k]):.2f}-{max(cpu[k]):.2f}"
+        print(f"{k:20s} {us[k]:12.2f} {us_cpu[k]:11.2f} {span:>19s} {base / us_cpu[k]:13.1f}x")
     goal_met = us_cpu["batch_kullback"] <= GOAL_US
     print(f"goal (issue #4): kullback <= {GOAL_US:g} us per estimate in a batch: "
-          f"{us_cpu['batch_kullback']:.2f} us CPU ({us['batch_kullback']:.2f} wall) -> "
+          f"{us_cpu['batch_kullback']:.2f} us CPU ({min(cpu['batch_kullback']):.2f}-"
+          f"{max(cpu['batch_kullback']):.2f}; {us['batch_kullback']:.2f} wall) -> "
           f"{'met' if goal_met else 'NOT met'}; batch estimates identical to per-cycle: {same}")
     print(json.dumps({
         "bench": "estimator_speed", "cycles": n, "repeats": args.repeats, "rpm": RPM,
         "us_per_estimate": {k: round(v, 3) for k, v in us.items()},
         "us_per_estimate_cpu": {k: round(v, 3) for k, v in us_cpu.items()},
+        "us_per_estimate_cpu_range": {k: [round(min(v), 3), round(max(v), 3)]
+                                      for k, v in cpu.items()},
         "speedup_vs_direct_numpy_cpu": {k: round(base / v, 2) for k, v in us_cpu.items()},
         "goal_us": GOAL_US, "goal_met": goal_met, "batch_identical": same}))
 

@@ -40,6 +40,7 @@ import math
 import statistics
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import ClassVar, NamedTuple
@@ -94,6 +95,39 @@ class Estimate(NamedTuple):
     ppp_deg: float
     status: str
     fit: float
+
+
+class EstimateBatch(Sequence):
+    """The estimates of a batch, one per row, held as columns: ``ppp_deg`` and
+    ``fit`` (float arrays) and ``code`` (index into :data:`STATUSES`). A
+    sequence of :class:`Estimate`: indexing or iterating builds the records
+    (the values of :meth:`Estimator.estimate`, cycle by cycle), so a caller
+    that reads the columns makes no per-row object."""
+
+    __slots__ = ("ppp_deg", "code", "fit")
+
+    def __init__(self, ppp_deg: np.ndarray, code: np.ndarray, fit: np.ndarray) -> None:
+        self.ppp_deg, self.code, self.fit = ppp_deg, code, fit
+
+    def __len__(self) -> int:
+        return self.code.shape[0]
+
+    def __getitem__(self, k):
+        if isinstance(k, slice):
+            return EstimateBatch(self.ppp_deg[k], self.code[k], self.fit[k])
+        return Estimate(float(self.ppp_deg[k]), STATUSES[self.code[k]], float(self.fit[k]))
+
+    def __iter__(self) -> Iterator[Estimate]:
+        return map(Estimate, self.ppp_deg.tolist(), [STATUSES[c] for c in self.code.tolist()],
+                   self.fit.tolist())
+
+    def __repr__(self) -> str:
+        return f"EstimateBatch({len(self)} rows)"
+
+    @property
+    def status(self) -> np.ndarray:
+        """The status names, one per row."""
+        return np.array(STATUSES)[self.code]
 
 
 @dataclass(frozen=True)
@@ -153,57 +187,140 @@ def _prepare_batch(theta, ion, sa, rpm, extra, i0, sd, charge):
 
 
 @njit(cache=True)
+def _history_sorted(ring, count, head):
+    """The ``count`` charges of the history ring (the oldest at ``head``),
+    sorted, in an array of the ring's capacity."""
+    cap = ring.shape[0]
+    srt = np.empty(cap)
+    for j in range(count):
+        srt[j] = ring[(head + j) % cap]
+    srt[:count] = np.sort(srt[:count])
+    return srt
+
+
+@njit(cache=True)
+def _is_misfire(n, k, step, sd, charge, z, frac, fixed, expected, min_history, srt, count):
+    """:meth:`Estimator.is_misfire` of a cycle whose window ends at sample
+    ``k`` of ``n``; the expected charge is ``expected`` if ``fixed``, else the
+    median (``statistics.median``'s) of the ``count`` sorted charges ``srt``."""
+    bound = z * sd * math.sqrt(max(n - k, 1)) * step
+    if fixed:
+        x = frac * expected
+        bound = x if x > bound else bound
+    elif count >= min_history:
+        h = count // 2
+        med = srt[h] if count % 2 else (srt[h - 1] + srt[h]) / 2
+        x = frac * med
+        bound = x if x > bound else bound
+    return charge < bound
+
+
+@njit(cache=True)
+def _history_push(q, ring, srt, count, head):
+    """Append charge ``q`` to the history ring (and its sorted copy) as the
+    deque does, dropping the oldest when full. Returns (count, head)."""
+    cap = ring.shape[0]
+    if cap == 0:
+        return count, head
+    if count == cap:  # the deque drops its oldest charge
+        old = ring[head]
+        ring[head] = q
+        head = (head + 1) % cap
+        j = 0
+        while j < count - 1 and srt[j] != old:
+            j += 1
+        for m in range(j, count - 1):
+            srt[m] = srt[m + 1]
+        count -= 1
+    else:
+        ring[(head + count) % cap] = q
+    j = count
+    while j > 0 and srt[j - 1] > q:
+        srt[j] = srt[j - 1]
+        j -= 1
+    srt[j] = q
+    return count + 1, head
+
+
+@njit(cache=True)
 def _misfire_scan(theta, i0, sd, charge, z, frac, fixed, expected, min_history, ring, count,
                   head, code):
     """The sequential part of :meth:`Estimator.estimate` over a batch: for each
     row (i0 = -1: bad input) its code, 0 fired, 1 failed, 2 misfire, and the
     charge history updated as the per-cycle calls would. ``ring`` (capacity
-    = history) holds ``count`` charges, the oldest at ``head``. The median is
-    that of ``statistics.median``, kept on a sorted copy. Returns (count, head)."""
+    = history) holds ``count`` charges, the oldest at ``head``. Returns
+    (count, head)."""
     n = theta.shape[0]
     step = (theta[n - 1] - theta[0]) / (n - 1)
-    cap = ring.shape[0]
-    srt = np.sort(ring[(head + np.arange(count)) % max(cap, 1)]) if count else np.empty(0)
-    srt = np.concatenate((srt, np.empty(cap - count)))
+    srt = _history_sorted(ring, count, head)
     for c in range(i0.shape[0]):
         k = i0[c]
         if k < 0 or k >= n - 4:
             code[c] = 1
-            continue
-        bound = z * sd[c] * math.sqrt(max(n - k, 1)) * step
-        if fixed:
-            x = frac * expected
-            bound = x if x > bound else bound
-        elif count >= min_history:
-            h = count // 2
-            med = srt[h] if count % 2 else (srt[h - 1] + srt[h]) / 2
-            x = frac * med
-            bound = x if x > bound else bound
-        if charge[c] < bound:
+        elif _is_misfire(n, k, step, sd[c], charge[c], z, frac, fixed, expected, min_history,
+                         srt, count):
             code[c] = 2
-            continue
-        code[c] = 0
-        if cap == 0:
-            continue
-        q = charge[c]
-        if count == cap:  # the deque drops its oldest charge
-            old = ring[head]
-            ring[head] = q
-            head = (head + 1) % cap
-            j = 0
-            while j < count - 1 and srt[j] != old:
-                j += 1
-            for m in range(j, count - 1):
-                srt[m] = srt[m + 1]
-            count -= 1
         else:
-            ring[(head + count) % cap] = q
-        j = count
-        while j > 0 and srt[j - 1] > q:
-            srt[j] = srt[j - 1]
-            j -= 1
-        srt[j] = q
-        count += 1
+            code[c] = 0
+            count, head = _history_push(charge[c], ring, srt, count, head)
+    return count, head
+
+
+@njit(cache=True)
+def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min):
+    """(status code, PPP, fit) of a fired cycle from the corrected kernel's
+    row ``r``: :meth:`KullbackCorrected._estimate` and :meth:`Estimator._status`,
+    the same IEEE operations. ``prior``: the :class:`PostFlamePrior` fields
+    as (snr_min, q_min, top_sd lo, top_sd hi, delay_ratio_min, edge_max)."""
+    ppp, fit = r[0], r[15]
+    if not math.isfinite(ppp):  # no admissible split: flame front only
+        return NO_POST_FLAME, np.nan, np.nan
+    sd = r[9]
+    ig = -sa
+    ff = r[13]
+    lone = r[11] < 0
+    found = (r[10] + k_noise * sd >= prior[0] * sd and r[6] >= prior[1]
+             and prior[2] <= r[12] <= prior[3]
+             and (not lone or r[14] <= prior[5])
+             and (lone or not math.isfinite(ff) or ff <= ig
+                  or ppp - ig >= prior[4] * (ff - ig)))
+    if not found:
+        return NO_POST_FLAME, ppp, fit
+    if not theta[i0] - 1.0 <= ppp <= theta[theta.shape[0] - 1]:
+        return FAILED, np.nan, fit
+    if not fit >= fit_min:
+        return POOR_FIT, ppp, fit
+    return OK, ppp, fit
+
+
+@njit(cache=True)
+def _corrected_batch(theta, ion, sa, rpm, extra, uniform, params, prior, lone_min, fit_min, z,
+                     frac, fixed, expected, min_history, ring, count, head, ppp, code, fit):
+    """:meth:`KullbackCorrected.estimate` for each row of ``ion``, in order, in
+    one pass: checks, window, noise, charge, misfire test against the running
+    history (``ring``, ``count``, ``head`` as in :func:`_misfire_scan`),
+    the corrected kernel and the status. Fills ``ppp``, ``code`` (index into
+    STATUSES) and ``fit``; returns (count, head)."""
+    n = theta.shape[0]
+    step = (theta[n - 1] - theta[0]) / (n - 1)
+    d, w = np.empty(2 * n), np.empty(n)
+    trace, tmp, out = np.empty((6, n)), np.empty(8), np.empty(kb.N_CORR)
+    srt = _history_sorted(ring, count, head)
+    for c in range(ion.shape[0]):
+        k, sd, charge = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d)
+        if k < 0 or k >= n - 4:
+            code[c], ppp[c], fit[c] = FAILED, np.nan, np.nan
+            continue
+        if _is_misfire(n, k, step, sd, charge, z, frac, fixed, expected, min_history, srt,
+                       count):
+            code[c], ppp[c], fit[c] = MISFIRE, np.nan, np.nan
+            continue
+        count, head = _history_push(charge, ring, srt, count, head)
+        lone_ok = theta[min(k, n - 1)] + sa[c] >= lone_min
+        kb.kullback_corrected_kernel(theta, ion[c], k, sd, lone_ok, params, uniform, w, trace,
+                                     tmp, out)
+        code[c], ppp[c], fit[c] = _corrected_status(theta, k, sa[c], out, params[0], prior,
+                                                    fit_min)
     return count, head
 
 
@@ -289,29 +406,56 @@ class Estimator(ABC):
             return Estimate(ppp, "poor_fit", fit)
         return Estimate(ppp, "ok", fit)
 
-    def estimate_batch(self, theta_deg, ion_ua, spark_advance_deg, rpm) -> list[Estimate]:
+    def estimate_batch(self, theta_deg, ion_ua, spark_advance_deg, rpm) -> EstimateBatch:
         """:meth:`estimate` for each row of a (cycles, N) array, in order: the
-        same estimates and the same charge history afterwards, with the checks,
-        window, noise, charge and misfire test done in one pass over the batch
-        (:meth:`_prepare_rows`) and the fired rows estimated by
-        :meth:`_estimate_rows`."""
+        same estimates, as an :class:`EstimateBatch` (columns, records on
+        demand), and the same charge history afterwards. By default the checks,
+        window, noise, charge and misfire test are done in one pass over the
+        batch (:meth:`_prepare_rows`) and the fired rows estimated by
+        :meth:`_estimate_rows`; a method may do it all in :meth:`_batch`."""
         theta = np.ascontiguousarray(theta_deg, dtype=float)
         ion = np.ascontiguousarray(np.atleast_2d(np.asarray(ion_ua, dtype=float)))
         rows = ion.shape[0]
+        if (theta.ndim != 1 or ion.ndim != 2 or ion.shape[1] != theta.size or theta.size < 8
+                or not np.isfinite(theta).all()):
+            return EstimateBatch(np.full(rows, math.nan), np.full(rows, FAILED, dtype=np.int8),
+                                 np.full(rows, math.nan))
         sa = np.ascontiguousarray(np.broadcast_to(np.asarray(spark_advance_deg, dtype=float),
                                                   (rows,)))
         n = np.ascontiguousarray(np.broadcast_to(np.asarray(rpm, dtype=float), (rows,)))
-        failed = Estimate(math.nan, "failed", math.nan)
-        if (theta.ndim != 1 or ion.ndim != 2 or ion.shape[1] != theta.size or theta.size < 8
-                or not np.isfinite(theta).all()):
-            return [failed] * rows
-        i0, sd, pre = self._prepare_rows(theta, ion, sa, n)
+        return EstimateBatch(*self._batch(theta, ion, sa, n))
+
+    def _batch(self, theta: np.ndarray, ion: np.ndarray, sa: np.ndarray,
+               rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(PPP, status code, fit) per row of a checked batch, the charge
+        history advanced."""
+        rows = ion.shape[0]
+        i0, sd, pre = self._prepare_rows(theta, ion, sa, rpm)
         fired = np.flatnonzero(pre == 0)
         ppp, fit = np.full(rows, math.nan), np.full(rows, math.nan)
-        code = np.where(pre == 1, FAILED, MISFIRE)
-        ppp[fired], code[fired], fit[fired] = self._estimate_rows(theta, ion, sa, n, i0, sd, fired)
-        return list(map(Estimate, ppp.tolist(), [STATUSES[c] for c in code.tolist()],
-                        fit.tolist()))
+        code = np.where(pre == 1, FAILED, MISFIRE).astype(np.int8)
+        ppp[fired], code[fired], fit[fired] = self._estimate_rows(theta, ion, sa, rpm, i0, sd,
+                                                                  fired)
+        return ppp, code, fit
+
+    def _history_ring(self, rows: int) -> tuple[np.ndarray, int]:
+        """The charge history as a ring for the batch kernels (room for
+        ``rows`` more when it has no maximum length) and its length."""
+        hist = self._charges
+        cap = hist.maxlen if hist.maxlen is not None else len(hist) + rows
+        ring = np.zeros(cap)
+        ring[:len(hist)] = list(hist)
+        return ring, len(hist)
+
+    def _set_history(self, ring: np.ndarray, count: int, head: int) -> None:
+        hist = self._charges
+        hist.clear()
+        hist.extend(ring[(head + np.arange(count)) % max(ring.size, 1)].tolist())
+
+    def _misfire_args(self) -> tuple:
+        fixed = self.expected_charge_uadeg is not None
+        return (float(self.misfire_z), float(self.misfire_frac), fixed,
+                float(self.expected_charge_uadeg) if fixed else 0.0, MIN_HISTORY)
 
     def _prepare_rows(self, theta: np.ndarray, ion: np.ndarray, sa: np.ndarray,
                       rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -321,18 +465,11 @@ class Estimator(ABC):
         i0 = np.empty(rows, dtype=np.int64)
         sd, charge = np.empty(rows), np.empty(rows)
         _prepare_batch(theta, ion, sa, rpm, float(self.extra_deg), i0, sd, charge)
-        hist = self._charges
-        cap = hist.maxlen if hist.maxlen is not None else len(hist) + rows
-        ring = np.zeros(cap)
-        ring[:len(hist)] = list(hist)
-        fixed = self.expected_charge_uadeg is not None
+        ring, count = self._history_ring(rows)
         code = np.empty(rows, dtype=np.int8)
-        count, head = _misfire_scan(theta, i0, sd, charge, float(self.misfire_z),
-                                    float(self.misfire_frac), fixed,
-                                    float(self.expected_charge_uadeg) if fixed else 0.0,
-                                    MIN_HISTORY, ring, len(hist), 0, code)
-        hist.clear()
-        hist.extend(ring[(head + np.arange(count)) % max(cap, 1)].tolist())
+        count, head = _misfire_scan(theta, i0, sd, charge, *self._misfire_args(), ring, count,
+                                    0, code)
+        self._set_history(ring, count, head)
         return i0, sd, code
 
     def _estimate_rows(self, theta: np.ndarray, ion: np.ndarray, sa: np.ndarray,
@@ -436,7 +573,8 @@ class KullbackCorrected(Estimator):
             self._scratch = (np.empty(n), np.empty((6, n)), np.empty(8))
         out = np.empty(kb.N_CORR)
         kb.kullback_corrected_kernel(cyc.theta_deg, cyc.ion_ua, cyc.i0, cyc.noise_sd_ua,
-                                     self._lone_ok(cyc), self.params, *self._scratch, out)
+                                     self._lone_ok(cyc), self.params,
+                                     kb.is_uniform(cyc.theta_deg), *self._scratch, out)
         return out
 
     def _estimate(self, cyc: Cycle) -> tuple[float, float, bool]:
@@ -454,33 +592,20 @@ class KullbackCorrected(Estimator):
             and (lone or self._delay_ok(cyc, r["ppp_deg"], r["ff1_deg"])))
         return r["ppp_deg"], r["fit"], found
 
-    def _estimate_rows(self, theta, ion, sa, rpm, i0, sd, rows):
-        """One kernel call over the fired rows, then :meth:`_estimate` and
-        :meth:`Estimator._status` on arrays (the same IEEE operations)."""
-        n = theta.size
+    def _batch(self, theta, ion, sa, rpm):
+        """The whole batch in one compiled pass (:func:`_corrected_batch`)."""
+        rows = ion.shape[0]
         pr = self.prior
-        lone_ok = theta[np.minimum(i0, n - 1)] + sa >= pr.lone_window_min_deg
-        r = np.empty((rows.size, kb.N_CORR))
-        kb.kullback_corrected_rows(theta, ion, rows.astype(np.int64), i0, sd, lone_ok,
-                                   self.params, r)
-        f = dict(zip(kb.CORR_FIELDS, r.T, strict=True))
-        ppp, fit, sd_r = f["ppp_deg"], f["fit"], f["noise_sd_ua"]
-        has = np.isfinite(ppp)
-        lone = f["mode"] < 0
-        ig = -sa[rows]
-        ff = f["ff1_deg"]
-        with np.errstate(invalid="ignore"):
-            delay_ok = (~np.isfinite(ff) | (ff <= ig)
-                        | (ppp - ig >= pr.delay_ratio_min * (ff - ig)))
-            found = (has & (f["peak2_ua"] + self.params[0] * sd_r >= pr.snr_min * sd_r)
-                     & (f["q2"] >= pr.q_min)
-                     & (pr.top_sd_deg[0] <= f["top_sd_deg"]) & (f["top_sd_deg"] <= pr.top_sd_deg[1])
-                     & (~lone | (f["edge"] <= pr.edge_max)) & (lone | delay_ok))
-            inside = has & (theta[i0[rows]] - 1.0 <= ppp) & (ppp <= theta[-1])
-            good = fit >= self.fit_min
-        code = np.where(~found, NO_POST_FLAME, np.where(~inside, FAILED,
-                                                         np.where(~good, POOR_FIT, OK)))
-        return np.where(found & ~inside, np.nan, ppp), code, np.where(has, fit, np.nan)
+        prior = np.array([pr.snr_min, pr.q_min, pr.top_sd_deg[0], pr.top_sd_deg[1],
+                          pr.delay_ratio_min, pr.edge_max], dtype=float)
+        ring, count = self._history_ring(rows)
+        ppp, code, fit = np.empty(rows), np.empty(rows, dtype=np.int8), np.empty(rows)
+        count, head = _corrected_batch(
+            theta, ion, sa, rpm, float(self.extra_deg), kb.is_uniform(theta), self.params,
+            prior, float(pr.lone_window_min_deg), float(self.fit_min), *self._misfire_args(),
+            ring, count, 0, ppp, code, fit)
+        self._set_history(ring, count, head)
+        return ppp, code, fit
 
 
 class _LeastSquares(Estimator):

@@ -272,19 +272,24 @@ def corr_params(**overrides: float) -> np.ndarray:
 
 
 @njit(cache=True)
-def _fit_terms(w, i0, n, q1, v1, q2, v2):
-    """What both fits need before their sample loop: the sum and the energy of
-    ``w[i0:n]``, which Gaussians take part, and each one's factor
-    q / sqrt(2 pi v), once per call (the same value as written per sample)."""
+def _sum_energy(w, i0, n):
+    """The sum and the energy of ``w[i0:n]``, summed in order."""
     total, energy = 0.0, 0.0
     for i in range(i0, n):
         total += w[i]
         energy += w[i] * w[i]
+    return total, energy
+
+
+@njit(cache=True)
+def _gauss_factors(q1, v1, q2, v2):
+    """Which Gaussians of a fit take part, and each one's factor
+    q / sqrt(2 pi v), once per fit (the same value as written per sample)."""
     use1 = q1 > 0.0 and v1 > 0.0
     use2 = q2 > 0.0 and v2 > 0.0
     c1 = q1 / math.sqrt(2.0 * math.pi * v1) if use1 else 0.0
     c2 = q2 / math.sqrt(2.0 * math.pi * v2) if use2 else 0.0
-    return total, energy, use1, use2, c1, c2
+    return use1, use2, c1, c2
 
 
 @njit(cache=True)
@@ -293,7 +298,8 @@ def mixture_fit(theta, w, i0, q1, m1, v1, q2, m2, v2):
     1 - sum (w - model)^2 / sum w^2 over the samples from ``i0`` on, the model
     scaled to the sum of ``w`` (1 = perfect, 0 = no better than zero)."""
     n = theta.shape[0]
-    total, energy, use1, use2, c1, c2 = _fit_terms(w, i0, n, q1, v1, q2, v2)
+    total, energy = _sum_energy(w, i0, n)
+    use1, use2, c1, c2 = _gauss_factors(q1, v1, q2, v2)
     if not energy > 0.0:
         return np.nan
     step = (theta[n - 1] - theta[0]) / (n - 1) if n > 1 else 1.0
@@ -313,6 +319,20 @@ FIT_BLOCK = 16  # samples per exact anchor of the Gaussian recurrence in mixture
 
 
 @njit(cache=True)
+def is_uniform(theta):
+    """Whether theta_i = theta_0 + i h, h = (theta_N-1 - theta_0) / (N - 1),
+    exactly: the grid :func:`mixture_fit_grid`'s recurrence is for."""
+    n = theta.shape[0]
+    if n < 2:
+        return False
+    h = (theta[n - 1] - theta[0]) / (n - 1)
+    i = 0
+    while i < n and theta[i] == theta[0] + i * h:
+        i += 1
+    return i == n
+
+
+@njit(cache=True)
 def mixture_fit_grid(theta, w, i0, q1, m1, v1, q2, m2, v2):
     """:func:`mixture_fit` on a uniform grid without an exp per sample: on
     theta_i = theta_0 + i h the Gaussian obeys g(i+1) = g(i) r(i),
@@ -322,19 +342,24 @@ def mixture_fit_grid(theta, w, i0, q1, m1, v1, q2, m2, v2):
     from :func:`mixture_fit` by ~1e-14 (measured on plant cycles in
     tests/test_estimators.py). A grid that is not uniform, or a Gaussian
     narrower than one sample (sigma < h), takes :func:`mixture_fit`."""
-    n = theta.shape[0]
-    if n < 2:
+    total, energy = _sum_energy(w, i0, theta.shape[0])
+    return _fit_grid(theta, w, i0, is_uniform(theta), total, energy, q1, m1, v1, q2, m2, v2)
+
+
+@njit(cache=True)
+def _fit_grid(theta, w, i0, uniform, total, energy, q1, m1, v1, q2, m2, v2):
+    """:func:`mixture_fit_grid` given :func:`is_uniform` of ``theta`` and the
+    :func:`_sum_energy` of ``w`` from ``i0``."""
+    if not uniform:
         return mixture_fit(theta, w, i0, q1, m1, v1, q2, m2, v2)
+    n = theta.shape[0]
     h = (theta[n - 1] - theta[0]) / (n - 1)
     # A Gaussian narrower than a sample (or so narrow that r overflows over the
     # buffer) takes the exps: its anchors could underflow.
     lim = max(h * h, n * h * h / 600.0)
     if (q1 > 0.0 and v1 > 0.0 and not v1 >= lim) or (q2 > 0.0 and v2 > 0.0 and not v2 >= lim):
         return mixture_fit(theta, w, i0, q1, m1, v1, q2, m2, v2)
-    for i in range(n):
-        if theta[i] != theta[0] + i * h:
-            return mixture_fit(theta, w, i0, q1, m1, v1, q2, m2, v2)
-    total, energy, use1, use2, c1, c2 = _fit_terms(w, i0, n, q1, v1, q2, v2)
+    use1, use2, c1, c2 = _gauss_factors(q1, v1, q2, v2)
     if not energy > 0.0:
         return np.nan
     scale = total * h
@@ -469,17 +494,16 @@ def sum_from(a, lo):
 
 
 @njit(cache=True)
-def _moments_from(theta, w, lo, total):
-    """:func:`_weighted_moments` of ``w`` whose samples before ``lo`` are zero
-    (they would add exact zeros: the same value)."""
-    mu = 0.0
-    for i in range(lo, theta.shape[0]):
-        mu += w[i] * theta[i]
-    mu /= total
+def _var_from(theta, w, lo, mu, total):
+    """The variance of :func:`_weighted_moments` of ``w`` whose samples before
+    ``lo`` are zero (they would add exact zeros: the same value), given its
+    mean ``mu``: the sum over ``lo`` on of w (theta - mu)^2, over ``total``.
+    The mean is sum(w theta) / total, summed in the same order (its callers
+    add it up with the sum of ``w``)."""
     var = 0.0
     for i in range(lo, theta.shape[0]):
         var += w[i] * (theta[i] - mu) ** 2
-    return mu, var / total
+    return var / total
 
 
 @njit(cache=True)
@@ -549,19 +573,21 @@ def _extend_trace(theta, w, total, mu, q_min, var1_min, var2_min, trace, last, u
 
 
 @njit(cache=True)
-def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, w, trace, tmp, out):
+def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, trace, tmp, out):
     """One cycle of the corrected estimator (see :func:`kullback_corrected`).
 
     ``y``: ion current (uA), used from sample ``i0`` (the end of the ignition
     window, 0 <= i0) on. ``sd``: its :func:`noise_sd` from ``i0``. ``lone_ok``:
     whether the one-mode hypothesis is admissible. ``params``: see
-    :func:`corr_params`. ``w`` (N), ``trace`` (6, N) and ``tmp`` (8) are
-    scratch; ``out`` (N_CORR) receives the CORR_FIELDS.
+    :func:`corr_params`. ``uniform``: :func:`is_uniform` of ``theta``.
+    ``w`` (N), ``trace`` (6, N) and ``tmp`` (8) are scratch; ``out`` (N_CORR)
+    receives the CORR_FIELDS.
 
     Class 2 is rescanned in place (the scan from a start index, the samples
     before it counting as zero) instead of on a masked copy; every sum runs
     over the same non-zero samples in the same order as the plain
-    formulation, so the results are the same bits.
+    formulation, so the results are the same bits. Sums over the same samples
+    share a loop (the charge, the first moment and the energy of the fit).
     """
     k_noise, q_min, var2_min, ff_sd_max = params[0], params[1], params[2], params[3]
     width_ratio, strip_margin, top_frac = params[4], params[5], params[6]
@@ -572,15 +598,19 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, w, trace, tmp, 
     lo = min(max(i0, 0), n)
     for i in range(lo):
         w[i] = 0.0
-    total = 0.0
+    total, first_moment, energy = 0.0, 0.0, 0.0
     for i in range(lo, n):
         v = y[i] - floor
-        w[i] = v if v > 0.0 else 0.0
-        total += w[i]
+        v = v if v > 0.0 else 0.0
+        w[i] = v
+        total += v
+        first_moment += v * theta[i]
+        energy += v * v
     out[9] = sd
     if not total > 0.0:
         return
-    mu, var = _moments_from(theta, w, lo, total)
+    mu = first_moment / total
+    var = _var_from(theta, w, lo, mu, total)
 
     # (a) Two modes, with the prior on each mode's weight and the post flame's width.
     t, last = _scan_from(theta, w, lo, total, mu, var, q_min, VAR_MIN_DEG2, var2_min, True,
@@ -596,12 +626,14 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, w, trace, tmp, 
     else:
         # (c) A narrow leading mode inside class 2 is a (second) flame-front peak.
         for _ in range(MAX_STRIPS):
-            total2 = 0.0
+            total2, moment2 = 0.0, 0.0
             for i in range(t + 1, n):
                 total2 += w[i]
+                moment2 += w[i] * theta[i]
             if not total2 > 0.0:
                 break
-            mu2, var2 = _moments_from(theta, w, t + 1, total2)
+            mu2 = moment2 / total2
+            var2 = _var_from(theta, w, t + 1, mu2, total2)
             s, _ = _scan_from(theta, w, t + 1, total2, mu2, var2, q_min, VAR_MIN_DEG2,
                               var2_min, False, trace, tmp)
             if s < 0:
@@ -661,7 +693,10 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, w, trace, tmp, 
         out[3], out[4], out[5] = trace[0, t], trace[1, t], trace[2, t]
         out[6], out[7], out[8] = 1.0 - trace[0, t], trace[3, t], trace[4, t]
         out[11] = float(mode)
-    out[15] = mixture_fit_grid(theta, w, i0, out[3], out[4], out[5], out[6], out[7], out[8])
+    if i0 != lo:  # i0 < 0: the fit's sums start elsewhere
+        total, energy = _sum_energy(w, i0, n)
+    out[15] = _fit_grid(theta, w, i0, uniform, total, energy, out[3], out[4], out[5], out[6],
+                        out[7], out[8])
 
 
 @njit(cache=True)
@@ -672,24 +707,11 @@ def kullback_corrected_batch_kernel(theta, y, i0, lone_ok, params, out):
     w, d = np.empty(n), np.empty(2 * n)
     trace = np.empty((6, n))
     tmp = np.empty(8)
+    uniform = is_uniform(theta)
     for c in range(y.shape[0]):
         sd = _noise_sd(y[c], i0[c], d)
-        kullback_corrected_kernel(theta, y[c], i0[c], sd, lone_ok[c], params, w, trace, tmp,
-                                  out[c])
-
-
-@njit(cache=True)
-def kullback_corrected_rows(theta, y, rows, i0, sd, lone_ok, params, out):
-    """:func:`kullback_corrected_kernel` on ``y[rows]``, with ``i0``, ``sd``
-    and ``lone_ok`` per row of ``y``; ``out`` is (rows.size, N_CORR)."""
-    n = theta.shape[0]
-    w = np.empty(n)
-    trace = np.empty((6, n))
-    tmp = np.empty(8)
-    for j in range(rows.shape[0]):
-        c = rows[j]
-        kullback_corrected_kernel(theta, y[c], i0[c], sd[c], lone_ok[c], params, w, trace, tmp,
-                                  out[j])
+        kullback_corrected_kernel(theta, y[c], i0[c], sd, lone_ok[c], params, uniform, w, trace,
+                                  tmp, out[c])
 
 
 def kullback_corrected(theta_deg: np.ndarray, ion_ua: np.ndarray, start_index: int,

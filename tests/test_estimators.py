@@ -16,7 +16,13 @@ import numpy as np
 import pytest
 
 from pc_host import kullback as kb
-from pc_host.estimators import STATUSES, Estimate, available_estimators, get_estimator
+from pc_host.estimators import (
+    STATUSES,
+    Estimate,
+    EstimateBatch,
+    available_estimators,
+    get_estimator,
+)
 from pc_host.lsq import fit_gaussians, gauss_sum
 from pc_host.truth import ppp_from_pressure
 from pc_host.window import ignition_window_end_deg, window_ion, window_ion_batch
@@ -373,9 +379,16 @@ def test_batch_equals_cycle_by_cycle(mixed_cycles, kwargs):
     ion, sa, rpm = mixed_cycles["ion"], mixed_cycles["sa"], mixed_cycles["rpm"]
     one, batch = get_estimator("kullback", **kwargs), get_estimator("kullback", **kwargs)
     want = [one.estimate(TH, ion[k], float(sa[k]), float(rpm[k])) for k in range(len(sa))]
-    got = batch.estimate_batch(TH, ion[:150], sa[:150], rpm[:150])
-    got += batch.estimate_batch(TH, ion[150:], sa[150:], rpm[150:])
+    first = batch.estimate_batch(TH, ion[:150], sa[:150], rpm[:150])
+    got = list(first) + list(batch.estimate_batch(TH, ion[150:], sa[150:], rpm[150:]))
     assert all(_same(a, b) for a, b in zip(want, got, strict=True))
+    # The columns are the records' values; indexing builds the same records.
+    assert isinstance(first, EstimateBatch) and len(first) == 150
+    assert list(first.status) == [e.status for e in want[:150]]
+    assert np.array_equal(first.ppp_deg, [e.ppp_deg for e in want[:150]], equal_nan=True)
+    assert np.array_equal(first.fit, [e.fit for e in want[:150]], equal_nan=True)
+    assert all(_same(first[k], want[k]) for k in (0, 9, 17, -1))
+    assert all(_same(a, b) for a, b in zip(first[10:20], want[10:20], strict=True))
     assert list(batch._charges) == list(one._charges)
     status = {e.status for e in want}
     assert {"ok", "misfire", "no_post_flame", "failed"} <= status
