@@ -29,6 +29,10 @@ part is kept because ``bench/control_quality.py`` measures that it helps):
 ``mapped``      + the reference follows the optimum over speed and load
                 (:mod:`pc_host.reference_map`, Publ. 3 Sec. 2.1): the
                 commanded reference is the one at 1500 rpm, 55 kPa.
+``adaptive``    + each cylinder's reference is trimmed by its heat loss,
+                observed in the thermal phase of its ion current
+                (:mod:`pc_host.thermal_trim`): the optimal PPP moves with
+                heat transfer (Publ. 7 Table 4), which no fixed map sees.
 
 For these ``gain`` is g (default 0.1). Every one keeps its state per cylinder.
 """
@@ -41,6 +45,8 @@ from dataclasses import dataclass, field, replace
 
 from pc_host.reference_map import DEFAULT as DEFAULT_REFERENCE_MAP
 from pc_host.reference_map import ReferenceMap
+from pc_host.thermal_trim import DEFAULT as DEFAULT_TRIM
+from pc_host.thermal_trim import ReferenceTrim, TrimCalibration
 
 
 @dataclass(frozen=True)
@@ -53,6 +59,9 @@ class ControlInput:
     applied_correction_deg: float  # what the ECU reported for this cycle
     rpm: float = math.nan  # operating point of the cycle (NaN: not known)
     map_kpa: float = math.nan
+    # pc_host.thermal_trim.thermal_features of the cycle's ion current (None: not
+    # computed, or the estimate is not ok); only the ``adaptive`` controller reads it
+    thermal: tuple[float, float] | None = None
 
 
 class Controller:
@@ -247,9 +256,36 @@ class MappedController(ScheduledController):
         return super().update(u)
 
 
+class AdaptiveController(MappedController):
+    """``mapped`` + each cylinder's reference trimmed by its heat loss as the
+    thermal ion current shows it (:mod:`pc_host.thermal_trim`)."""
+
+    name = "adaptive"
+    uses_thermal_features = True
+    calibration: TrimCalibration = DEFAULT_TRIM
+
+    def __init__(self, gain: float = 0.1):
+        super().__init__(gain)
+        self.trims: dict[int, ReferenceTrim] = {}
+        self._ref_used: dict[int, float] = {}
+
+    def update(self, u: ControlInput) -> float:
+        trim = self.trims.get(u.cylinder)
+        if trim is None:
+            trim = self.trims[u.cylinder] = ReferenceTrim(self.calibration)
+        # the features are of a cycle the loop ran on the reference used before
+        used = self._ref_used.get(u.cylinder, u.ppp_ref_deg)
+        shift = trim.update(u.thermal if u.estimate_ok else None, used, u.rpm, u.map_kpa)
+        u = replace(u, ppp_ref_deg=u.ppp_ref_deg + shift)
+        self._ref_used[u.cylinder] = u.ppp_ref_deg + (
+            self.reference_map.shift(u.rpm, u.map_kpa)
+            if math.isfinite(u.rpm) and math.isfinite(u.map_kpa) else 0.0)
+        return super().update(u)
+
+
 CONTROLLERS: dict[str, type[Controller]] = {
     c.name: c for c in (ThesisController, NormalisedController, RobustController,
-                        ScheduledController, MappedController)}
+                        ScheduledController, MappedController, AdaptiveController)}
 
 
 def get_controller(name: str, gain: float | None = None) -> Controller:

@@ -26,6 +26,7 @@ from dbc import BufferAssembler, extend_cycle
 from dbc.runtime import NodeBase, acceptance_filters
 from pc_host.controller import ControlInput, get_controller
 from pc_host.estimators import get_estimator
+from pc_host.thermal_trim import thermal_features
 from pc_host.truth import ppp_from_pressure
 
 PA_PER_BAR = 1e5
@@ -244,10 +245,13 @@ class HostNode(NodeBase):
         self.timers.cancel((cyc.cylinder, cyc.cycle))
         applied = float(cyc.spark["Correction"]) if cyc.spark is not None else 0.0
         ok = status == "ok" and math.isfinite(ppp)
+        thermal = None
+        if ok and cyc.ion is not None and getattr(self.controller, "uses_thermal_features", False):
+            thermal = thermal_features(cyc.angles, cyc.ion)
         correction = self.controller.update(ControlInput(
             cyc.cylinder, cyc.cycle, ppp, ok, self.ppp_ref, applied,
             rpm=cyc.rpm if cyc.rpm is not None else math.nan,
-            map_kpa=cyc.extra.get("map_kpa", math.nan)))
+            map_kpa=cyc.extra.get("map_kpa", math.nan), thermal=thermal))
         self.estimates += 1
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
         msg = self.enc.encode("HostCorrection", {

@@ -35,7 +35,7 @@ controller = true
 """
 
 
-@pytest.mark.parametrize("controller", ["thesis", "scheduled", "mapped"])
+@pytest.mark.parametrize("controller", ["thesis", "scheduled", "mapped", "adaptive"])
 def test_offline_loop_is_the_live_loop_frame_for_frame(tmp_path, controller):
     """Same seed, same draws as the plant node (misfire test, burn angles, ion
     chain from one generator): the offline coupling of the ECU and host nodes

@@ -1,0 +1,150 @@
+"""The thermal-ion-current reference trim: its features, its observer, the
+``adaptive`` controller, and on the plant that it follows heat transfer."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from pc_host.controller import ControlInput, get_controller
+from pc_host.study import StudyConfig, efficiency
+from pc_host.thermal_trim import (
+    DEFAULT,
+    FLOOR_UA,
+    LATE_FROM_DEG,
+    ReferenceTrim,
+    feature_level,
+    thermal_features,
+)
+
+THETA = np.arange(-33.0, 95.0)  # the DAQ's buffer: 128 samples 1 deg apart
+
+
+def test_features_are_the_post_flame_peak_and_late_charge():
+    ion = np.zeros_like(THETA)
+    ion[THETA == -5.0] = 50.0  # flame front: outside both windows
+    ion[THETA == 16.0] = 12.0
+    ion[THETA == 20.0] = 7.0
+    ion[(THETA > LATE_FROM_DEG) & (THETA <= 35.0)] = 2.0  # 10 samples
+    ion[THETA == 60.0] = -3.0  # noise below zero adds nothing
+    peak, late = thermal_features(THETA, ion)
+    assert peak == pytest.approx(math.log(12.0))
+    assert late == pytest.approx(math.log(2.0 * 10 * 1.0))
+    # no post-flame current at all: floored, finite
+    assert thermal_features(THETA, np.zeros_like(THETA)) == (math.log(FLOOR_UA),) * 2
+
+
+def test_a_buffer_that_misses_the_windows_is_refused():
+    theta = np.arange(-33.0, 20.0)
+    with pytest.raises(ValueError, match="does not cover"):
+        thermal_features(theta, np.ones_like(theta))
+
+
+def test_level_ignores_the_weak_hump_tail():
+    rng = np.random.default_rng(0)
+    x = rng.normal(2.0, 0.1, (1000, 2))
+    x[:150] = math.log(FLOOR_UA)  # 15 % of cycles with no hump
+    # the same small bias in calibration and in use; the plain mean is ruined
+    assert feature_level(x) == pytest.approx([2.0, 2.0], abs=0.05)
+    assert np.mean(x, axis=0)[0] < 1.2
+
+
+def _feed(trim: ReferenceTrim, f, ref, n, rpm=1500.0, map_kpa=55.0):
+    out = 0.0
+    for _ in range(n):
+        out = trim.update(tuple(f), ref, rpm, map_kpa)
+    return out
+
+
+def test_trim_is_zero_for_the_nominal_engine_at_any_reference():
+    cal = DEFAULT
+    r0, f0, s = cal.r0_deg, np.array(cal.f0), np.array(cal.slope_per_deg)
+    assert _feed(ReferenceTrim(cal), f0, r0, cal.window) == pytest.approx(0.0, abs=1e-9)
+    # held 4 deg later, the features move by the loop's own PPP slope: still no trim
+    assert _feed(ReferenceTrim(cal), f0 + 4 * s, r0 + 4, cal.window) == \
+        pytest.approx(0.0, abs=1e-9)
+
+
+def test_less_thermal_current_means_a_later_reference_within_the_clamp():
+    cal = DEFAULT
+    f0 = np.array(cal.f0)
+    trim = ReferenceTrim(cal)
+    assert _feed(trim, f0 - 0.05, cal.r0_deg, cal.min_cycles - 1) == 0.0  # not yet
+    later = _feed(trim, f0 - 0.05, cal.r0_deg, 1)
+    assert later == pytest.approx(-0.05 * sum(cal.gain_deg))
+    assert later > 0.0  # more heat lost: the optimum is later (Publ. 7 Table 4)
+    assert _feed(ReferenceTrim(cal), f0 - 5.0, cal.r0_deg, cal.window) == cal.max_trim_deg
+    assert _feed(ReferenceTrim(cal), f0 + 5.0, cal.r0_deg, cal.window) == -cal.max_trim_deg
+
+
+def test_away_from_the_calibrated_point_the_trim_holds_off_and_forgets():
+    cal = DEFAULT
+    trim = ReferenceTrim(cal)
+    assert _feed(trim, np.array(cal.f0) - 0.1, cal.r0_deg, cal.window) > 1.0
+    assert trim.update(cal.f0, cal.r0_deg, 3000.0, 55.0) == 0.0
+    assert trim.update(cal.f0, cal.r0_deg, 1500.0, math.nan) == 0.0
+    assert trim.off_point_cycles == 2 and not trim.features
+    # back at the point it starts over
+    assert _feed(trim, np.array(cal.f0) - 0.1, cal.r0_deg, cal.min_cycles - 1) == 0.0
+
+
+def test_bad_calibration_records_are_refused():
+    with pytest.raises(ValueError, match="window"):
+        replace(DEFAULT, window=10, min_cycles=20)
+    with pytest.raises(ValueError, match="max_trim"):
+        replace(DEFAULT, max_trim_deg=0.0)
+
+
+def test_adaptive_is_mapped_until_it_has_learnt_and_keeps_one_trim_per_cylinder():
+    a, m = get_controller("adaptive"), get_controller("mapped")
+    rng = np.random.default_rng(2)
+    low = tuple(np.array(DEFAULT.f0) - 0.1)  # this cylinder loses more heat
+    for n in range(DEFAULT.min_cycles - 1):
+        u = ControlInput(1, n, 16.0 + rng.normal(0, 2), True, 16.0, 0.0, 1500.0, 55.0,
+                         thermal=low)
+        assert a.update(u) == m.update(u)
+    for n in range(DEFAULT.min_cycles, 2 * DEFAULT.window):
+        a.update(ControlInput(1, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=low))
+        a.update(ControlInput(2, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=DEFAULT.f0))
+    assert a.trims[1].trim_deg > 1.5
+    assert abs(a.trims[2].trim_deg) < 0.2
+    # a cycle without an ok estimate teaches nothing
+    n1 = len(a.trims[1].features)
+    a.update(ControlInput(1, 999, math.nan, False, 16.0, 0.0, 1500.0, 55.0, thermal=low))
+    assert len(a.trims[1].features) == n1
+
+
+SEEDS = (5, 6, 7)
+
+
+@pytest.fixture(scope="module")
+def heat_transfer_rows():
+    """Per controller, the C1 x0.5 and x2 rows of three seeds, in that order."""
+    cfg = StudyConfig(water=(0.0,), burn_scale=(1.0,), c1_scale=(0.5, 2.0), cycles=400,
+                      warmup=200)
+    return {name: [r for seed in SEEDS
+                   for r in efficiency(replace(cfg, controller=name, seed=seed))["rows"]]
+            for name in ("scheduled", "adaptive")}
+
+
+def test_on_the_plant_the_trim_follows_heat_transfer_and_wins_work(heat_transfer_rows):
+    """C1 x0.5 moves the optimal PPP to ~13 deg, x2 to ~20 deg (Publ. 7 Table 4):
+    the fixed reference (16.1 deg) stays put, the trimmed one moves towards
+    each optimum and loses less than half the work (these seeds and
+    disturbance levels are not the calibration's). One run's trim scatters by
+    about a degree (400 cycles of a noisy feature), so the figures are means
+    over the seeds."""
+    fixed, trimmed = heat_transfer_rows["scheduled"], heat_transfer_rows["adaptive"]
+
+    def mean(rows, key, c1):
+        return np.mean([r[key] for r in rows if r["c1_scale"] == c1])
+
+    ppp = "closed_loop_ppp_mean_deg"
+    assert mean(trimmed, ppp, 0.5) < mean(fixed, ppp, 0.5) - 1.0
+    assert mean(trimmed, ppp, 2.0) > mean(fixed, ppp, 2.0) + 1.0
+    loss = "closed_loop_loss_pct"
+    assert np.mean([r[loss] for r in trimmed]) < 0.6 * np.mean([r[loss] for r in fixed])
+    assert max(r["closed_loop_sa_std_deg"] for r in trimmed) < 1.0
