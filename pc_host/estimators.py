@@ -156,11 +156,12 @@ class Cycle:
 
 
 @njit(cache=True)
-def _prepare_row(theta, y, sa, rpm, extra, d):
+def _prepare_row(theta, y, sa, rpm, extra, d, counts):
     """(i0, noise sd, charge) of one cycle, i0 = -1 for non-finite input: the
     first theta >= theta_end + extra (Publ. 2 eq. 1, as ``np.searchsorted``),
     ``kb.noise_sd`` from there and ``np.sum(y[i0:]) * step``, the same bits.
-    ``theta`` is finite; ``d`` is scratch twice its length."""
+    ``theta`` is finite; ``d`` (three times its length) and ``counts``
+    (``kb.NOISE_BUCKETS``) are scratch."""
     n = theta.shape[0]
     if not (math.isfinite(sa) and math.isfinite(rpm) and rpm > 0.0):
         return -1, np.nan, np.nan
@@ -170,20 +171,21 @@ def _prepare_row(theta, y, sa, rpm, extra, d):
     step = (theta[n - 1] - theta[0]) / (n - 1)
     start = -sa + RINGING_DEG_AT_REF * rpm / RINGING_REF_RPM + extra
     i0 = np.searchsorted(theta, start)
-    return i0, kb._noise_sd(y, i0, d), kb.sum_from(y, i0) * step
+    return i0, kb._noise_sd(y, i0, d, counts), kb.sum_from(y, i0) * step
 
 
 @njit(cache=True)
 def _prepare_one(theta, y, sa, rpm, extra):
-    return _prepare_row(theta, y, sa, rpm, extra, np.empty(2 * theta.shape[0]))
+    return _prepare_row(theta, y, sa, rpm, extra, np.empty(3 * theta.shape[0]),
+                        np.empty(kb.NOISE_BUCKETS, dtype=np.int64))
 
 
 @njit(cache=True)
 def _prepare_batch(theta, ion, sa, rpm, extra, i0, sd, charge):
     """:func:`_prepare_row` for each row of ``ion``."""
-    d = np.empty(2 * theta.shape[0])
+    d, counts = np.empty(3 * theta.shape[0]), np.empty(kb.NOISE_BUCKETS, dtype=np.int64)
     for c in range(ion.shape[0]):
-        i0[c], sd[c], charge[c] = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d)
+        i0[c], sd[c], charge[c] = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d, counts)
 
 
 @njit(cache=True)
@@ -303,11 +305,12 @@ def _corrected_batch(theta, ion, sa, rpm, extra, uniform, params, prior, lone_mi
     STATUSES) and ``fit``; returns (count, head)."""
     n = theta.shape[0]
     step = (theta[n - 1] - theta[0]) / (n - 1)
-    d, w = np.empty(2 * n), np.empty(n)
+    d, w = np.empty(3 * n), np.empty(n)
+    counts = np.empty(kb.NOISE_BUCKETS, dtype=np.int64)
     trace, tmp, out = np.empty((6, n)), np.empty(8), np.empty(kb.N_CORR)
     srt = _history_sorted(ring, count, head)
     for c in range(ion.shape[0]):
-        k, sd, charge = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d)
+        k, sd, charge = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d, counts)
         if k < 0 or k >= n - 4:
             code[c], ppp[c], fit[c] = FAILED, np.nan, np.nan
             continue

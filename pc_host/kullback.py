@@ -427,20 +427,78 @@ def _select_pair(buf, m, k):
         src, dst = dst, src
 
 
+NOISE_BUCKETS = 64  # value buckets of the first pass of the noise sd's median
+SMALL_BUCKET = 24  # a bucket up to this full is sorted by insertion, a fuller one selected
+
+
 @njit(cache=True)
-def _noise_sd(y, i0, d):
-    """:func:`noise_sd` with ``d`` (at least 2 (N - i0 - 1) long) as scratch.
-    The median is ``np.median``'s: the middle order statistic, or the mean
-    (a + b) / 2 of the two middle ones, found by selection."""
+def _select_pair_bucketed(d, m, k, lo, hi, counts, tmp):
+    """:func:`_select_pair` of ``d[:m]`` (left as it is), all of whose values
+    lie in [``lo``, ``hi``]. One pass counts them into ``counts.size`` equal
+    buckets of value; the bucket index int((v - lo) * scale) is monotone in v
+    (each operation rounds monotonically), so order statistic k lies in the
+    bucket where the counts pass k, and k - 1 lies there too or is the largest
+    value of the buckets below. That bucket is copied to ``tmp`` (at least 2m
+    long) and ordered there. The same two values as a selection over all of
+    ``d[:m]``, found in about two passes instead of a quickselect's partitions."""
+    below = -np.inf
+    if not hi > lo:  # all equal
+        return (lo if k >= 1 else below), lo
+    nb = counts.shape[0]
+    scale = (nb - 1) / (hi - lo)
+    if not (hi < np.inf and scale < np.inf):
+        for i in range(m):
+            tmp[i] = d[i]
+        return _select_pair(tmp, m, k)
+    for b in range(nb):
+        counts[b] = 0
+    for i in range(m):
+        counts[int((d[i] - lo) * scale)] += 1
+    cum, bk = 0, 0
+    while cum + counts[bk] <= k:
+        cum += counts[bk]
+        bk += 1
+    r = k - cum  # rank of order statistic k in its bucket
+    j = 0
+    for i in range(m):  # branch-free: b < bk is a coin toss
+        v = d[i]
+        b = int((v - lo) * scale)
+        tmp[j] = v
+        j += b == bk
+        u = v if b < bk else below
+        below = u if u > below else below
+    if j > SMALL_BUCKET:
+        a, x = _select_pair(tmp, j, r)
+        return (a if r >= 1 else below), x
+    for i in range(1, j):
+        v = tmp[i]
+        q = i
+        while q > 0 and tmp[q - 1] > v:
+            tmp[q] = tmp[q - 1]
+            q -= 1
+        tmp[q] = v
+    return (tmp[r - 1] if r >= 1 else below), tmp[r]
+
+
+@njit(cache=True)
+def _noise_sd(y, i0, d, counts):
+    """:func:`noise_sd` with ``d`` (at least 3 (N - i0 - 1) long) and
+    ``counts`` (NOISE_BUCKETS integers) as scratch. The median is
+    ``np.median``'s: the middle order statistic, or the mean (a + b) / 2 of
+    the two middle ones, found by :func:`_select_pair_bucketed`."""
     n = y.shape[0] - i0
     if n < 3:
         return 0.0
     m = n - 1
+    lo, hi = np.inf, -np.inf
     for i in range(m):
-        d[i] = abs(y[i0 + i + 1] - y[i0 + i])
-        if d[i] != d[i]:
+        v = abs(y[i0 + i + 1] - y[i0 + i])
+        if v != v:
             return np.nan
-    a, b = _select_pair(d, m, m >> 1)
+        d[i] = v
+        lo = min(lo, v)
+        hi = max(hi, v)
+    a, b = _select_pair_bucketed(d, m, m >> 1, lo, hi, counts, d[m:])
     med = b if m & 1 else (a + b) / 2
     return 1.482602 * med / math.sqrt(2.0)
 
@@ -450,7 +508,8 @@ def noise_sd(y, i0):
     """Robust white-noise standard deviation of y[i0:]: MAD of the first
     differences (slow signal cancels in a difference, the few steep flame-front
     samples do not move a median), divided by sqrt(2)."""
-    return _noise_sd(y, i0, np.empty(2 * max(y.shape[0] - i0 - 1, 0)))
+    return _noise_sd(y, i0, np.empty(3 * max(y.shape[0] - i0 - 1, 0)),
+                     np.empty(NOISE_BUCKETS, dtype=np.int64))
 
 
 @njit(cache=True)
@@ -704,12 +763,13 @@ def kullback_corrected_batch_kernel(theta, y, i0, lone_ok, params, out):
     """:func:`kullback_corrected_kernel` over the rows of ``y`` (noise sd
     included); ``i0`` and ``lone_ok`` per row."""
     n = theta.shape[0]
-    w, d = np.empty(n), np.empty(2 * n)
+    w, d = np.empty(n), np.empty(3 * n)
+    counts = np.empty(NOISE_BUCKETS, dtype=np.int64)
     trace = np.empty((6, n))
     tmp = np.empty(8)
     uniform = is_uniform(theta)
     for c in range(y.shape[0]):
-        sd = _noise_sd(y[c], i0[c], d)
+        sd = _noise_sd(y[c], i0[c], d, counts)
         kullback_corrected_kernel(theta, y[c], i0[c], sd, lone_ok[c], params, uniform, w, trace,
                                   tmp, out[c])
 

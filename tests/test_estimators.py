@@ -447,19 +447,33 @@ def test_grid_fit_is_the_exp_fit(mixed_cycles):
 
 
 def test_numba_median_and_sum_are_numpys():
-    """The kernels' noise sd (median by selection) and charge (pairwise sum)
-    are np.median's and np.sum's values to the bit."""
+    """The kernels' noise sd (median by bucket count and selection) and charge
+    (pairwise sum) are np.median's and np.sum's values to the bit: on random
+    data, with ties, constant runs, outliers that crowd every other value into
+    one bucket, and differences that overflow."""
     rng = np.random.default_rng(4)
-    for _ in range(2000):
+    for _ in range(4000):
         n = int(rng.integers(3, 300))
         y = rng.standard_normal(n) * 10.0 ** rng.uniform(-3, 3)
-        if rng.random() < 0.3:
+        u = rng.random()
+        if u < 0.3:
             y = np.round(y, 1)  # ties
+        elif u < 0.4:
+            y[rng.integers(0, n, 1 + n // 20)] = 1e6 * rng.standard_normal()  # outliers
+        elif u < 0.45:
+            y[: int(rng.integers(0, n))] = 2.5  # a constant run (zero differences)
+        elif u < 0.5:
+            y = np.where(rng.random(n) < 0.5, 1.7e308, -1.7e308)  # differences overflow
+        elif u < 0.52:
+            y = np.full(n, -0.3)
         i0 = int(rng.integers(0, n))
-        d = np.abs(np.diff(y[i0:]))
-        want = 1.482602 * np.median(d) / math.sqrt(2.0) if n - i0 >= 3 else 0.0
+        with np.errstate(over="ignore", invalid="ignore"):
+            d = np.abs(np.diff(y[i0:]))
+            want = 1.482602 * np.median(d) / math.sqrt(2.0) if n - i0 >= 3 else 0.0
+            total = float(np.sum(y[i0:]))
         assert kb.noise_sd(y, i0) == want
-        assert kb.sum_from(y, i0) == float(np.sum(y[i0:]))
+        got = kb.sum_from(y, i0)
+        assert got == total or (math.isnan(got) and math.isnan(total))
 
 
 def test_weak_post_flame_is_flagged():
