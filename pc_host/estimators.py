@@ -165,9 +165,11 @@ def _prepare_row(theta, y, sa, rpm, extra, d, counts):
     n = theta.shape[0]
     if not (math.isfinite(sa) and math.isfinite(rpm) and rpm > 0.0):
         return -1, np.nan, np.nan
-    for i in range(n):
-        if not math.isfinite(y[i]):
-            return -1, np.nan, np.nan
+    finite = True
+    for i in range(n):  # branch-free, so it vectorises
+        finite &= abs(y[i]) < np.inf
+    if not finite:
+        return -1, np.nan, np.nan
     step = (theta[n - 1] - theta[0]) / (n - 1)
     start = -sa + RINGING_DEG_AT_REF * rpm / RINGING_REF_RPM + extra
     i0 = np.searchsorted(theta, start)
@@ -423,10 +425,8 @@ class Estimator(ABC):
                 or not np.isfinite(theta).all()):
             return EstimateBatch(np.full(rows, math.nan), np.full(rows, FAILED, dtype=np.int8),
                                  np.full(rows, math.nan))
-        sa = np.ascontiguousarray(np.broadcast_to(np.asarray(spark_advance_deg, dtype=float),
-                                                  (rows,)))
-        n = np.ascontiguousarray(np.broadcast_to(np.asarray(rpm, dtype=float), (rows,)))
-        return EstimateBatch(*self._batch(theta, ion, sa, n))
+        return EstimateBatch(*self._batch(theta, ion, _per_row(spark_advance_deg, rows),
+                                          _per_row(rpm, rows)))
 
     def _batch(self, theta: np.ndarray, ion: np.ndarray, sa: np.ndarray,
                rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -451,9 +451,12 @@ class Estimator(ABC):
         return ring, len(hist)
 
     def _set_history(self, ring: np.ndarray, count: int, head: int) -> None:
+        """The history from a ring that the kernels left with ``count``
+        charges, the oldest at ``head`` (0 unless the ring is full)."""
         hist = self._charges
         hist.clear()
-        hist.extend(ring[(head + np.arange(count)) % max(ring.size, 1)].tolist())
+        hist.extend(ring[head:count].tolist())
+        hist.extend(ring[:head].tolist())
 
     def _misfire_args(self) -> tuple:
         fixed = self.expected_charge_uadeg is not None
@@ -513,6 +516,14 @@ class Estimator(ABC):
         if not math.isfinite(flame_front_deg) or flame_front_deg <= ig:
             return True
         return ppp - ig >= self.prior.delay_ratio_min * (flame_front_deg - ig)
+
+
+def _per_row(x, rows: int) -> np.ndarray:
+    """``x`` (a number or one per row) as a contiguous float array of ``rows``."""
+    a = np.asarray(x, dtype=float)
+    if a.shape != (rows,) or not a.flags.c_contiguous:
+        a = np.ascontiguousarray(np.broadcast_to(a, (rows,)))
+    return a
 
 
 _REGISTRY: dict[str, type[Estimator]] = {}
