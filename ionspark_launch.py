@@ -777,9 +777,10 @@ def control_figures(cycles_csv: Path) -> dict:
     for cyl in sorted({int(x) for x in c["cylinder"]}):
         sel = c["cylinder"] == cyl
         true = np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel])
+        used = c["ppp_ref_used_deg"][sel] if "ppp_ref_used_deg" in c else None
         out[f"cylinder_{cyl}"] = step_metrics(c["cycle"][sel], c["ppp_ref_deg"][sel], true,
                                               c["spark_advance_deg"][sel],
-                                              c["controller_on"][sel])
+                                              c["controller_on"][sel], ppp_ref_used=used)
     return out
 
 

@@ -99,7 +99,7 @@ def run_one(job: tuple[str, str, int, int, str]) -> dict:
     else:
         steps = [s for per_cyl in summary["control"].values() for s in per_cyl
                  if s["from_cycle"] > 0]
-    keep = ("cycle", "cylinder", "ppp_ref_deg", "ppp_true_deg", "ppp_est_deg",
+    keep = ("cycle", "cylinder", "ppp_ref_deg", "ppp_ref_used_deg", "ppp_true_deg", "ppp_est_deg",
             "spark_advance_deg", "estimate_status", "misfire", "water_on", "torque_nm",
             "controller_on")
     return {"job": job[:3], "steps": steps,
@@ -109,24 +109,25 @@ def run_one(job: tuple[str, str, int, int, str]) -> dict:
 def water_steps(c: dict, band: float = 1.0, hold: int = 10) -> list[dict]:
     """Settle figures after each switch of the water, per cylinder (the water
     switches are the segments; the same zero-phase and causal filters)."""
-    from pc_host.analysis import first_settled, segment_zero_phase
+    from pc_host.analysis import first_settled, reference_target, segment_zero_phase
     from pc_host.controller import lp_filter
 
     out = []
     for cyl in sorted(set(c["cylinder"].astype(int))):
         sel = c["cylinder"] == cyl
         true = np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel])
-        lp, ref = np.array(lp_filter(true)), c["ppp_ref_deg"][sel]
+        lp = np.array(lp_filter(true))
+        ref = reference_target(c["ppp_ref_deg"][sel], c["ppp_ref_used_deg"][sel])
         sa, water = c["spark_advance_deg"][sel], c["water_on"][sel]
         edges = list(np.flatnonzero(np.diff(water)) + 1)
         zp = segment_zero_phase(true, [0] + edges)
         edges.append(len(water))
         for a, b in zip(edges[:-1], edges[1:], strict=True):
-            k = first_settled(zp[a:b], ref[a], band, hold)
+            k = first_settled(zp[a:b], ref[a:b], band, hold)
             s0 = a + (k if k is not None else b - a)
             out.append({"from_cycle": int(c["cycle"][sel][a]), "cycles": int(b - a),
                         "settle_cycles": k,
-                        "settle_cycles_causal_lp": first_settled(lp[a:b], ref[a], band, hold),
+                        "settle_cycles_causal_lp": first_settled(lp[a:b], ref[a:b], band, hold),
                         "ppp_error_deg": float(np.nanmean(true[s0:b] - ref[s0:b]))
                         if b - s0 > 1 else math.nan,
                         "sa_std_deg": float(np.std(sa[s0:b])) if b - s0 > 1 else math.nan,
@@ -267,7 +268,7 @@ def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--controllers", default="thesis,normalised,robust,scheduled")
+    ap.add_argument("--controllers", default="thesis,normalised,robust,scheduled,adaptive")
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--cylinders", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2)

@@ -58,8 +58,9 @@ def zero_phase_lp(values, a: float = LP_POLE) -> np.ndarray:
     return out
 
 
-def first_settled(mean_ppp: np.ndarray, ref: float, band_deg: float, hold: int) -> int | None:
-    """First k from which ``hold`` cycles in a row are within the band (NaN: outside)."""
+def first_settled(mean_ppp: np.ndarray, ref, band_deg: float, hold: int) -> int | None:
+    """First k from which ``hold`` cycles in a row are within the band around
+    ``ref`` (a number, or one per cycle) (NaN: outside)."""
     inside = np.abs(mean_ppp - ref) <= band_deg
     return next((k for k in range(mean_ppp.size - hold + 1) if inside[k:k + hold].all()),
                 None)
@@ -84,11 +85,24 @@ def segment_zero_phase(ppp_true, starts: list[int]) -> np.ndarray:
     return out
 
 
+def reference_target(ppp_ref, ppp_ref_used=None) -> np.ndarray:
+    """Per cycle, the reference the loop was holding: the host's reported one
+    (``HostReference``: map shift and thermal trim included) where it is
+    known, else the commanded one."""
+    ref = np.asarray(ppp_ref, float)
+    if ppp_ref_used is None:
+        return ref
+    used = np.asarray(ppp_ref_used, float)
+    return np.where(np.isfinite(used), used, ref)
+
+
 def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float = BAND_DEG,
-                 hold: int = 10, settle_skip: int = 0) -> list[dict]:
-    """One dict per step of the reference (one cylinder's rows, in cycle order)."""
+                 hold: int = 10, settle_skip: int = 0, ppp_ref_used=None) -> list[dict]:
+    """One dict per step of the commanded reference (one cylinder's rows, in
+    cycle order); settle and error against :func:`reference_target`."""
     cycle = np.asarray(cycle, float)
     ref = np.asarray(ppp_ref, float)
+    target = reference_target(ref, ppp_ref_used)
     true = np.asarray(ppp_true, float)
     spark = np.asarray(spark, float)
     on = np.asarray(controller_on, float) > 0
@@ -100,15 +114,15 @@ def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float
     for a, b in zip(starts, ends, strict=True):
         if not on[a:b].any() or b - a < hold + 2:
             continue
-        settle = first_settled(zp[a:b], ref[a], band_deg, hold)
+        settle = first_settled(zp[a:b], target[a:b], band_deg, hold)
         s0 = a + (settle if settle is not None else b - a) + settle_skip
-        err = true[s0:b] - ref[a]
+        err = true[s0:b] - target[s0:b]
         out.append({
             "from_cycle": int(cycle[a]),
             "cycles": int(b - a),
             "ppp_ref_deg": float(ref[a]),
             "settle_cycles": settle,
-            "settle_cycles_causal_lp": first_settled(lp[a:b], ref[a], band_deg, hold),
+            "settle_cycles_causal_lp": first_settled(lp[a:b], target[a:b], band_deg, hold),
             "ppp_error_deg": float(np.nanmean(err)) if np.isfinite(err).any() else math.nan,
             "sa_std_deg": float(np.nanstd(spark[s0:b])) if b - s0 > 1 else math.nan,
         })

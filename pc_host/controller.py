@@ -62,6 +62,7 @@ class ControlInput:
     # pc_host.thermal_trim.thermal_features of the cycle's ion current (None: not
     # computed, or the estimate is not ok); only the ``adaptive`` controller reads it
     thermal: tuple[float, float] | None = None
+    closed_loop: bool = True  # the ECU applied the loop's correction this cycle
 
 
 class Controller:
@@ -71,6 +72,15 @@ class Controller:
 
     def update(self, u: ControlInput) -> float:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def reference_used(self, cylinder: int) -> float | None:
+        """The PPP reference the last update of ``cylinder`` held it to (None:
+        the commanded one as it came)."""
+        return None
+
+    def trim_report(self, cylinder: int) -> tuple[float, str, int]:
+        """(thermal trim deg, its state, cycles averaged): see ``adaptive``."""
+        return 0.0, "none", 0
 
 
 class ThesisController(Controller):
@@ -154,6 +164,10 @@ class LoopController(Controller):
 
     def state(self, cylinder: int) -> _CylinderState:
         return self._cyl.setdefault(cylinder, _CylinderState())
+
+    def reference_used(self, cylinder: int) -> float | None:
+        st = self._cyl.get(cylinder)
+        return None if st is None else st.ref
 
     def update(self, u: ControlInput) -> float:
         s, st = self.settings, self.state(u.cylinder)
@@ -267,20 +281,29 @@ class AdaptiveController(MappedController):
     def __init__(self, gain: float = 0.1):
         super().__init__(gain)
         self.trims: dict[int, ReferenceTrim] = {}
-        self._ref_used: dict[int, float] = {}
 
     def update(self, u: ControlInput) -> float:
         trim = self.trims.get(u.cylinder)
         if trim is None:
             trim = self.trims[u.cylinder] = ReferenceTrim(self.calibration)
-        # the features are of a cycle the loop ran on the reference used before
-        used = self._ref_used.get(u.cylinder, u.ppp_ref_deg)
-        shift = trim.update(u.thermal if u.estimate_ok else None, used, u.rpm, u.map_kpa)
-        u = replace(u, ppp_ref_deg=u.ppp_ref_deg + shift)
-        self._ref_used[u.cylinder] = u.ppp_ref_deg + (
-            self.reference_map.shift(u.rpm, u.map_kpa)
-            if math.isfinite(u.rpm) and math.isfinite(u.map_kpa) else 0.0)
-        return super().update(u)
+        learn = u.estimate_ok and u.closed_loop
+        shift = trim.update(u.thermal if learn else None, u.ppp_est_deg, u.rpm, u.map_kpa)
+        return super().update(replace(u, ppp_ref_deg=u.ppp_ref_deg + shift))
+
+    def trim_report(self, cylinder: int) -> tuple[float, str, int]:
+        t = self.trims.get(cylinder)
+        if t is None:
+            return 0.0, "learning", 0
+        state = ("off_point" if t.off_point else
+                 "active" if len(t.features) >= t.cal.min_cycles else "learning")
+        return t.trim_deg, state, len(t.features)
+
+    def summary(self) -> dict:
+        """Per cylinder: the trim now, the cycles it averages, the cycles held
+        off away from the calibrated operating point (for summary.json)."""
+        return {str(c): {"thermal_trim_deg": t.trim_deg, "cycles_averaged": len(t.features),
+                         "off_point_cycles": t.off_point_cycles}
+                for c, t in sorted(self.trims.items())}
 
 
 CONTROLLERS: dict[str, type[Controller]] = {

@@ -168,6 +168,8 @@ class HostNode(NodeBase):
             "estimate_minus_pressure_ppp_mean_deg": float(np.mean(err)),
             "estimate_minus_pressure_ppp_rms_deg": float(np.sqrt(np.mean(err**2))),
             "faults": self.faults.as_dict(),
+            **({"reference_trim": self.controller.summary()}
+               if hasattr(self.controller, "summary") else {}),
         }
 
     # ------------------------------------------------------------ internals
@@ -251,7 +253,8 @@ class HostNode(NodeBase):
         correction = self.controller.update(ControlInput(
             cyc.cylinder, cyc.cycle, ppp, ok, self.ppp_ref, applied,
             rpm=cyc.rpm if cyc.rpm is not None else math.nan,
-            map_kpa=cyc.extra.get("map_kpa", math.nan), thermal=thermal))
+            map_kpa=cyc.extra.get("map_kpa", math.nan), thermal=thermal,
+            closed_loop=bool(cyc.spark["ClosedLoop"]) if cyc.spark is not None else False))
         self.estimates += 1
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
         msg = self.enc.encode("HostCorrection", {
@@ -259,4 +262,15 @@ class HostNode(NodeBase):
             "PppEstimate": ppp if math.isfinite(ppp) else 0.0, "EstimateStatus": status,
             "FeedbackSource": self.feedback})
         self.latency_ms.append((self.perf() - t_rx) * 1e3)
-        return [msg]
+        return [msg, *self._reference_report(cyc)]
+
+    def _reference_report(self, cyc: _Cycle) -> list:
+        """``HostReference``: what the controller held this cycle's PPP to."""
+        used = self.controller.reference_used(cyc.cylinder)
+        used = self.ppp_ref if used is None else used
+        if not math.isfinite(used):
+            return []
+        trim, state, averaged = self.controller.trim_report(cyc.cylinder)
+        return [self.enc.encode("HostReference", {
+            "Cylinder": cyc.cylinder, "Cycle": cyc.cycle, "PppReferenceUsed": used,
+            "ReferenceTrim": trim, "TrimState": state, "TrimCycles": min(averaged, 2047)})]

@@ -4,7 +4,7 @@
   ``CanutilsLogWriter``), replayable with ``canplayer`` and readable with
   ``can.LogReader``.
 * ``cycles.csv``: one row per cylinder-cycle, rebuilt only from decoded frames
-  (EngineState, EcuSpark, HostCorrection, PlantTruth, PlantTruthBurn and the
+  (EngineState, EcuSpark, HostCorrection, HostReference, PlantTruth, PlantTruthBurn and the
   test-cell commands), the way a lab logger sees the experiment. A cycle whose
   frames did not all arrive is kept with the missing fields empty and counted
   in ``incomplete_rows``; files are written under a temporary name and renamed,
@@ -24,7 +24,8 @@ from dbc.runtime import NodeBase
 
 COLUMNS = (
     "cycle", "cylinder", "rpm", "map_kpa", "spark_advance_deg", "correction_deg",
-    "ppp_ref_deg", "ppp_est_deg", "ppp_true_deg", "mfb50_true_deg", "torque_nm", "imep_bar",
+    "ppp_ref_deg", "ppp_ref_used_deg", "reference_trim_deg", "ppp_est_deg", "ppp_true_deg",
+    "mfb50_true_deg", "torque_nm", "imep_bar",
     "water_on", "controller_on", "estimate_status", "ecu_status", "deadline_miss",
     "misfire", "dtd_deg", "dtb_deg",
 )
@@ -107,6 +108,9 @@ class RecorderNode(NodeBase):
             ok = s["EstimateStatus"] == "ok"
             row.update(ppp_est_deg=s["PppEstimate"] if ok else math.nan,
                        estimate_status=s["EstimateStatus"])
+        elif name == "HostReference":
+            row.update(ppp_ref_used_deg=s["PppReferenceUsed"],
+                       reference_trim_deg=s["ReferenceTrim"])
         elif name == "PlantTruth":
             mis = bool(s["Misfire"])
             row.update(ppp_true_deg=s["PppTrue"], torque_nm=s["BrakeTorque"],

@@ -14,12 +14,15 @@ later) from one that loses less.
 The observer, per cylinder:
 
     f_k        = thermal_features(theta, ion)   (ln of post-flame peak and late charge)
-    f_bar      = feature_level of f over the last ``window`` ok cycles
-    r_bar      = mean of the PPP reference used over those cycles
-    f_corr     = f_bar - s (r_bar - r0)          (the loop's own PPP moves f by s per deg)
+    f_bar      = feature_level of f over the last ``window`` ok closed-loop cycles
+    p_bar      = mean PPP estimate of those cycles
+    f_corr     = f_bar - s (p_bar - p0)          (the PPP itself moves f by s per deg)
     trim_deg   = clip(b . (f_corr - f0), +-max_trim_deg)
 
-``r0``, ``f0`` (nominal engine held at ``r0``), ``s`` and ``b`` come from
+The correction uses the PPP the cylinder had (its estimate), not the
+reference: right through a switch-on, a clamp that keeps the loop off its
+reference, or a reference step. ``p0`` and ``f0`` (the nominal engine held at
+the calibration's reference), ``s`` and ``b`` come from
 :func:`pc_host.trim_calibration.calibrate`, which runs the closed loop on the
 plant over a calibration set of disturbances (not the study's grid) and
 regresses the optimal PPP on the features, as a test-cell calibration would.
@@ -77,7 +80,7 @@ def thermal_features(theta_deg: np.ndarray, ion_ua: np.ndarray) -> tuple[float, 
 class TrimCalibration:
     """What :func:`pc_host.trim_calibration.calibrate` found (see module doc)."""
 
-    r0_deg: float  # PPP reference held while calibrating, deg ATDC
+    ppp0_deg: float  # mean PPP estimate of the nominal engine held at the reference, deg ATDC
     f0: tuple[float, float]  # features of the nominal engine held at r0
     slope_per_deg: tuple[float, float]  # d f / d PPP at the nominal engine
     gain_deg: tuple[float, float]  # b: deg of optimal PPP per unit of feature
@@ -106,33 +109,37 @@ class ReferenceTrim:
 
     cal: TrimCalibration
     features: deque = field(default_factory=deque)
-    refs: deque = field(default_factory=deque)
+    ppps: deque = field(default_factory=deque)
     trim_deg: float = 0.0
     off_point_cycles: int = 0
+    off_point: bool = False  # the last cycle was away from the calibrated point
 
-    def update(self, features: tuple[float, float] | None, ppp_ref_deg: float,
+    def update(self, features: tuple[float, float] | None, ppp_est_deg: float,
                rpm: float, map_kpa: float) -> float:
-        """Take one cycle (``features`` None: no usable cycle) and return the
-        trim to add to the reference of the next one."""
+        """Take one cycle (``features`` None: not an ok closed-loop cycle) with
+        its PPP estimate, and return the trim to add to the next reference."""
         cal = self.cal
-        if not (math.isfinite(rpm) and math.isfinite(map_kpa) and cal.covers(rpm, map_kpa)):
+        self.off_point = not (math.isfinite(rpm) and math.isfinite(map_kpa)
+                              and cal.covers(rpm, map_kpa))
+        if self.off_point:
             # Another operating point: what was learnt is not about it.
             self.off_point_cycles += 1
             self.features.clear()
-            self.refs.clear()
+            self.ppps.clear()
             self.trim_deg = 0.0
             return 0.0
-        if features is not None and all(math.isfinite(x) for x in features):
+        if (features is not None and math.isfinite(ppp_est_deg)
+                and all(math.isfinite(x) for x in features)):
             self.features.append(features)
-            self.refs.append(ppp_ref_deg)
+            self.ppps.append(ppp_est_deg)
             if len(self.features) > cal.window:
                 self.features.popleft()
-                self.refs.popleft()
+                self.ppps.popleft()
         if len(self.features) < cal.min_cycles:
             return self.trim_deg
         f_bar = feature_level(self.features)
-        r_bar = float(np.mean(self.refs))
-        trim = sum(b * (f - s * (r_bar - cal.r0_deg) - f0) for b, f, s, f0 in
+        p_bar = float(np.mean(self.ppps))
+        trim = sum(b * (f - s * (p_bar - cal.ppp0_deg) - f0) for b, f, s, f0 in
                    zip(cal.gain_deg, f_bar, cal.slope_per_deg, cal.f0, strict=True))
         self.trim_deg = min(max(float(trim), -cal.max_trim_deg), cal.max_trim_deg)
         return self.trim_deg
@@ -142,5 +149,5 @@ class ReferenceTrim:
 #: calibration engines x 3 runs of 400 cycles: residual sd 1.18 deg of a 1.78 deg
 #: spread of their optimal PPP).
 DEFAULT = TrimCalibration(
-    r0_deg=16.125, f0=(2.5091, 3.9927), slope_per_deg=(-0.02841, 0.07405),
-    gain_deg=(-29.53, -9.888), rpm=1500.0, map_kpa=55.0, window=400)
+    ppp0_deg=16.003, f0=(2.5091, 3.9927), slope_per_deg=(-0.02879, 0.07504),
+    gain_deg=(-32.95, -8.412), rpm=1500.0, map_kpa=55.0, window=400)

@@ -70,3 +70,20 @@ def test_zero_phase_filter_has_unit_gain_bridges_misfires_and_keeps_edges_quiet(
     gap = np.r_[np.full(20, 10.0), np.nan, np.full(20, 10.0)]
     out = zero_phase_lp(gap)
     assert np.isnan(out[20]) and np.allclose(out[np.isfinite(out)], 10.0)
+
+
+def test_settle_and_error_are_against_the_reference_the_loop_held():
+    """An adaptive loop holds commanded + trim: a PPP sitting on that is settled
+    with no error, and the steps are still those of the commanded reference;
+    cycles without a report fall back to the commanded reference."""
+    n = 200
+    ref = np.where(np.arange(n) < 100, 14.0, 20.0)
+    used = ref + 1.5  # a trim of 1.5 deg
+    used[:5] = np.nan
+    steps = step_metrics(np.arange(n), ref, ref + 1.5, np.zeros(n), np.ones(n),
+                         ppp_ref_used=used)
+    assert [s["from_cycle"] for s in steps] == [0, 100]
+    assert steps[1]["settle_cycles"] == 10
+    assert abs(steps[1]["ppp_error_deg"]) < 1e-9
+    against_commanded = step_metrics(np.arange(n), ref, ref + 1.5, np.zeros(n), np.ones(n))
+    assert against_commanded[1]["ppp_error_deg"] > 1.4

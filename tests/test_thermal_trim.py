@@ -59,12 +59,12 @@ def _feed(trim: ReferenceTrim, f, ref, n, rpm=1500.0, map_kpa=55.0):
     return out
 
 
-def test_trim_is_zero_for_the_nominal_engine_at_any_reference():
+def test_trim_is_zero_for_the_nominal_engine_at_any_ppp():
     cal = DEFAULT
-    r0, f0, s = cal.r0_deg, np.array(cal.f0), np.array(cal.slope_per_deg)
-    assert _feed(ReferenceTrim(cal), f0, r0, cal.window) == pytest.approx(0.0, abs=1e-9)
-    # held 4 deg later, the features move by the loop's own PPP slope: still no trim
-    assert _feed(ReferenceTrim(cal), f0 + 4 * s, r0 + 4, cal.window) == \
+    p0, f0, s = cal.ppp0_deg, np.array(cal.f0), np.array(cal.slope_per_deg)
+    assert _feed(ReferenceTrim(cal), f0, p0, cal.window) == pytest.approx(0.0, abs=1e-9)
+    # 4 deg later, the features move by the PPP's own slope: still no trim
+    assert _feed(ReferenceTrim(cal), f0 + 4 * s, p0 + 4, cal.window) == \
         pytest.approx(0.0, abs=1e-9)
 
 
@@ -72,23 +72,23 @@ def test_less_thermal_current_means_a_later_reference_within_the_clamp():
     cal = DEFAULT
     f0 = np.array(cal.f0)
     trim = ReferenceTrim(cal)
-    assert _feed(trim, f0 - 0.05, cal.r0_deg, cal.min_cycles - 1) == 0.0  # not yet
-    later = _feed(trim, f0 - 0.05, cal.r0_deg, 1)
+    assert _feed(trim, f0 - 0.05, cal.ppp0_deg, cal.min_cycles - 1) == 0.0  # not yet
+    later = _feed(trim, f0 - 0.05, cal.ppp0_deg, 1)
     assert later == pytest.approx(-0.05 * sum(cal.gain_deg))
     assert later > 0.0  # more heat lost: the optimum is later (Publ. 7 Table 4)
-    assert _feed(ReferenceTrim(cal), f0 - 5.0, cal.r0_deg, cal.window) == cal.max_trim_deg
-    assert _feed(ReferenceTrim(cal), f0 + 5.0, cal.r0_deg, cal.window) == -cal.max_trim_deg
+    assert _feed(ReferenceTrim(cal), f0 - 5.0, cal.ppp0_deg, cal.window) == cal.max_trim_deg
+    assert _feed(ReferenceTrim(cal), f0 + 5.0, cal.ppp0_deg, cal.window) == -cal.max_trim_deg
 
 
 def test_away_from_the_calibrated_point_the_trim_holds_off_and_forgets():
     cal = DEFAULT
     trim = ReferenceTrim(cal)
-    assert _feed(trim, np.array(cal.f0) - 0.1, cal.r0_deg, cal.window) > 1.0
-    assert trim.update(cal.f0, cal.r0_deg, 3000.0, 55.0) == 0.0
-    assert trim.update(cal.f0, cal.r0_deg, 1500.0, math.nan) == 0.0
+    assert _feed(trim, np.array(cal.f0) - 0.1, cal.ppp0_deg, cal.window) > 1.0
+    assert trim.update(cal.f0, cal.ppp0_deg, 3000.0, 55.0) == 0.0
+    assert trim.update(cal.f0, cal.ppp0_deg, 1500.0, math.nan) == 0.0
     assert trim.off_point_cycles == 2 and not trim.features
     # back at the point it starts over
-    assert _feed(trim, np.array(cal.f0) - 0.1, cal.r0_deg, cal.min_cycles - 1) == 0.0
+    assert _feed(trim, np.array(cal.f0) - 0.1, cal.ppp0_deg, cal.min_cycles - 1) == 0.0
 
 
 def test_bad_calibration_records_are_refused():
@@ -111,10 +111,41 @@ def test_adaptive_is_mapped_until_it_has_learnt_and_keeps_one_trim_per_cylinder(
         a.update(ControlInput(2, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=DEFAULT.f0))
     assert a.trims[1].trim_deg > 1.5
     assert abs(a.trims[2].trim_deg) < 0.2
-    # a cycle without an ok estimate teaches nothing
+    # a cycle without an ok estimate, or with the ECU's loop open, teaches nothing
     n1 = len(a.trims[1].features)
     a.update(ControlInput(1, 999, math.nan, False, 16.0, 0.0, 1500.0, 55.0, thermal=low))
+    a.update(ControlInput(1, 999, 30.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=low,
+                          closed_loop=False))
     assert len(a.trims[1].features) == n1
+    assert a.trim_report(1) == (a.trims[1].trim_deg, "active", n1)
+    assert a.reference_used(1) == pytest.approx(16.0 + a.trims[1].trim_deg)
+
+
+def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
+    """``HostReference`` (DBC) carries the reference the host held each cycle
+    to; the recorder decodes it into cycles.csv and summary.json has the trims."""
+    import json
+
+    import ionspark
+    from pc_host.analysis import read_cycles
+
+    scenario = tmp_path / "steady.toml"
+    scenario.write_text('description = "adaptive, steady"\ncycles = 120\npace = "lockstep"\n'
+                        'seed = 4\n[testcell]\nrpm = 1500.0\nmap_kpa = 55.0\n'
+                        'ppp_ref_deg = 16.0\ncontroller = false\n'
+                        '[[timeline]]\ncycle = 20\ncontroller = true\n')
+    out = tmp_path / "run"
+    assert ionspark.main(["run", "--scenario", str(scenario), "--controller", "adaptive",
+                          "--out", str(out), "--quiet", "--no-plots"]) == 0
+    c = read_cycles(out / "cycles.csv")
+    used, trim = c["ppp_ref_used_deg"], c["reference_trim_deg"]
+    assert np.isfinite(used).all()
+    assert np.abs(used - (c["ppp_ref_deg"] + trim)).max() <= 0.05  # one LSB apart at most
+    learnt = c["cycle"] >= 20 + DEFAULT.min_cycles + 2  # open-loop cycles teach nothing
+    assert (trim[~learnt] == 0.0).all() and (trim[learnt] != 0.0).any()
+    host = json.loads((out / "summary.json").read_text())["nodes"]["host"]
+    taught = (c["controller_on"] == 1) & (c["estimate_status"] == "ok")
+    assert host["reference_trim"]["1"]["cycles_averaged"] == int(taught.sum()) > 80
 
 
 SEEDS = (5, 6, 7)
