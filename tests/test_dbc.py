@@ -33,6 +33,7 @@ DIMENSIONLESS = {
     "Segment",
     "Counter",
     "FaultCount",
+    "TrimCycles",
 }
 EXPECTED_UNITS = {
     "EngineSpeed": "rpm",
@@ -43,6 +44,8 @@ EXPECTED_UNITS = {
     "Correction": "deg",
     "PppEstimate": "deg",
     "PppReference": "deg",
+    "PppReferenceUsed": "deg",
+    "ReferenceTrim": "deg",
     "PppTrue": "deg",
     "Mfb50": "deg",
     "FlameDevelopmentAngle": "deg",
