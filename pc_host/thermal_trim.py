@@ -77,16 +77,36 @@ def thermal_features(theta_deg: np.ndarray, ion_ua: np.ndarray) -> tuple[float, 
 
 
 @dataclass(frozen=True)
-class TrimCalibration:
-    """What :func:`pc_host.trim_calibration.calibrate` found (see module doc)."""
+class TrimPoint:
+    """The calibration at one operating point (see the module doc)."""
 
     ppp0_deg: float  # mean PPP estimate of the nominal engine held at the reference, deg ATDC
-    f0: tuple[float, float]  # features of the nominal engine held at r0
-    slope_per_deg: tuple[float, float]  # d f / d PPP at the nominal engine
+    f0: tuple[float, float]  # features of the nominal engine held there
+    slope_per_deg: tuple[float, float]  # d f / d PPP (estimate) at the nominal engine
     gain_deg: tuple[float, float]  # b: deg of optimal PPP per unit of feature
-    rpm: float  # operating point of the calibration
-    map_kpa: float
-    rpm_tol: float = 150.0  # the trim holds off further than this from the point
+
+    def trim(self, f_bar, p_bar: float) -> float:
+        return float(sum(b * (f - s * (p_bar - self.ppp0_deg) - f0) for b, f, s, f0 in
+                         zip(self.gain_deg, f_bar, self.slope_per_deg, self.f0, strict=True)))
+
+
+_POINT_FIELDS = ("ppp0_deg", "f0", "slope_per_deg", "gain_deg")
+
+
+@dataclass(frozen=True)
+class TrimCalibration:
+    """Trim points over speed x load (rows: ``map_kpa``), looked up bilinearly,
+    as :func:`pc_host.trim_calibration.calibrate_map` found them.
+
+    The trim holds off outside the grid (by more than ``rpm_tol`` /
+    ``map_tol_kpa``). Within it, a cylinder's history restarts when its
+    operating point has moved by more than those tolerances from where the
+    history began: the features' levels belong to an operating point."""
+
+    rpm: tuple[float, ...]
+    map_kpa: tuple[float, ...]
+    points: tuple[tuple[TrimPoint, ...], ...]
+    rpm_tol: float = 150.0
     map_tol_kpa: float = 6.0
     window: int = 400  # ok cycles averaged
     min_cycles: int = 60  # before this many the trim stays 0
@@ -97,10 +117,65 @@ class TrimCalibration:
             raise ValueError("thermal trim: need window >= min_cycles >= 1")
         if not self.max_trim_deg > 0.0:
             raise ValueError("thermal trim: max_trim_deg must be positive")
+        if (len(self.points) != len(self.map_kpa)
+                or any(len(row) != len(self.rpm) for row in self.points)):
+            raise ValueError("thermal trim: points do not match the speed x load axes")
+        if any(np.diff(self.rpm) <= 0) or any(np.diff(self.map_kpa) <= 0):
+            raise ValueError("thermal trim: axes must be strictly increasing")
 
     def covers(self, rpm: float, map_kpa: float) -> bool:
-        return (abs(rpm - self.rpm) <= self.rpm_tol
-                and abs(map_kpa - self.map_kpa) <= self.map_tol_kpa)
+        return (self.rpm[0] - self.rpm_tol <= rpm <= self.rpm[-1] + self.rpm_tol
+                and self.map_kpa[0] - self.map_tol_kpa <= map_kpa
+                <= self.map_kpa[-1] + self.map_tol_kpa)
+
+    def moved(self, a: tuple[float, float], b: tuple[float, float]) -> bool:
+        return abs(a[0] - b[0]) > self.rpm_tol or abs(a[1] - b[1]) > self.map_tol_kpa
+
+    def at(self, rpm: float, map_kpa: float) -> TrimPoint:
+        """Every field bilinear in speed and load, clamped to the grid."""
+        (i, u), (j, v) = _cell(self.rpm, rpm), _cell(self.map_kpa, map_kpa)
+        corners = [(self.points[jj][ii], (1 - u if ii == i else u) * (1 - v if jj == j else v))
+                   for jj in {j, min(j + 1, len(self.map_kpa) - 1)}
+                   for ii in {i, min(i + 1, len(self.rpm) - 1)}]
+        return TrimPoint(**{
+            name: _weighted([getattr(p, name) for p, _ in corners], [w for _, w in corners])
+            for name in _POINT_FIELDS})
+
+    def to_json(self) -> dict:
+        return {**{k: getattr(self, k) for k in ("rpm", "map_kpa", "rpm_tol", "map_tol_kpa",
+                                                 "window", "min_cycles", "max_trim_deg")},
+                "points": [[{k: getattr(p, k) for k in _POINT_FIELDS} for p in row]
+                           for row in self.points]}
+
+    @classmethod
+    def from_json(cls, data: dict) -> TrimCalibration:
+        try:
+            points = tuple(tuple(TrimPoint(float(p["ppp0_deg"]), tuple(map(float, p["f0"])),
+                                           tuple(map(float, p["slope_per_deg"])),
+                                           tuple(map(float, p["gain_deg"]))) for p in row)
+                           for row in data["points"])
+            return cls(rpm=tuple(map(float, data["rpm"])),
+                       map_kpa=tuple(map(float, data["map_kpa"])), points=points,
+                       **{k: data[k] for k in ("rpm_tol", "map_tol_kpa", "window",
+                                               "min_cycles", "max_trim_deg") if k in data})
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"thermal trim calibration: {exc}") from None
+
+
+def _cell(axis: tuple[float, ...], x: float) -> tuple[int, float]:
+    """Lower index and weight of ``x`` on ``axis`` (clamped)."""
+    if len(axis) == 1:
+        return 0, 0.0
+    x = min(max(x, axis[0]), axis[-1])
+    i = min(int(np.searchsorted(axis, x, side="right")) - 1, len(axis) - 2)
+    return i, (x - axis[i]) / (axis[i + 1] - axis[i])
+
+
+def _weighted(values: list, weights: list[float]):
+    if isinstance(values[0], tuple):
+        return tuple(float(sum(w * v[k] for v, w in zip(values, weights, strict=True)))
+                     for k in range(len(values[0])))
+    return float(sum(w * v for v, w in zip(values, weights, strict=True)))
 
 
 @dataclass
@@ -112,7 +187,16 @@ class ReferenceTrim:
     ppps: deque = field(default_factory=deque)
     trim_deg: float = 0.0
     off_point_cycles: int = 0
-    off_point: bool = False  # the last cycle was away from the calibrated point
+    off_point: bool = False  # the last cycle was outside the calibrated grid
+    anchor: tuple[float, float] | None = None  # operating point the history is of
+    point: TrimPoint | None = None  # the calibration there
+
+    def _restart(self, anchor: tuple[float, float] | None) -> None:
+        self.features.clear()
+        self.ppps.clear()
+        self.trim_deg = 0.0
+        self.anchor = anchor
+        self.point = None if anchor is None else self.cal.at(*anchor)
 
     def update(self, features: tuple[float, float] | None, ppp_est_deg: float,
                rpm: float, map_kpa: float) -> float:
@@ -122,12 +206,12 @@ class ReferenceTrim:
         self.off_point = not (math.isfinite(rpm) and math.isfinite(map_kpa)
                               and cal.covers(rpm, map_kpa))
         if self.off_point:
-            # Another operating point: what was learnt is not about it.
+            # Off the calibrated grid: nothing learnt applies.
             self.off_point_cycles += 1
-            self.features.clear()
-            self.ppps.clear()
-            self.trim_deg = 0.0
+            self._restart(None)
             return 0.0
+        if self.anchor is None or cal.moved(self.anchor, (rpm, map_kpa)):
+            self._restart((rpm, map_kpa))
         if (features is not None and math.isfinite(ppp_est_deg)
                 and all(math.isfinite(x) for x in features)):
             self.features.append(features)
@@ -137,17 +221,23 @@ class ReferenceTrim:
                 self.ppps.popleft()
         if len(self.features) < cal.min_cycles:
             return self.trim_deg
-        f_bar = feature_level(self.features)
-        p_bar = float(np.mean(self.ppps))
-        trim = sum(b * (f - s * (p_bar - cal.ppp0_deg) - f0) for b, f, s, f0 in
-                   zip(cal.gain_deg, f_bar, cal.slope_per_deg, cal.f0, strict=True))
-        self.trim_deg = min(max(float(trim), -cal.max_trim_deg), cal.max_trim_deg)
+        trim = self.point.trim(feature_level(self.features), float(np.mean(self.ppps)))
+        self.trim_deg = min(max(trim, -cal.max_trim_deg), cal.max_trim_deg)
         return self.trim_deg
 
 
-#: ``python -m pc_host.trim_calibration`` (saab preset, 1500 rpm, 55 kPa; 24
-#: calibration engines x 3 runs of 400 cycles: residual sd 1.18 deg of a 1.78 deg
-#: spread of their optimal PPP).
-DEFAULT = TrimCalibration(
-    ppp0_deg=16.003, f0=(2.5091, 3.9927), slope_per_deg=(-0.02879, 0.07504),
-    gain_deg=(-32.95, -8.412), rpm=1500.0, map_kpa=55.0, window=400)
+def load(path=None) -> TrimCalibration:
+    """The calibration file (default: the package's ``data/thermal_trim.json``,
+    written by ``python -m pc_host.trim_calibration --write``)."""
+    import json
+    from importlib import resources
+
+    if path is None:
+        text = resources.files("pc_host").joinpath("data", "thermal_trim.json").read_text()
+    else:
+        with open(path) as f:
+            text = f.read()
+    return TrimCalibration.from_json(json.loads(text))
+
+
+DEFAULT = load()

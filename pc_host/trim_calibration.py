@@ -16,8 +16,10 @@ The calibration set is not the efficiency study's grid: water 0/0.5/1, burn
 x0.9/x1.1, C1 x0.6/0.8/1.25/1.6, three runs each on its own seeds; the study's grid (water 0/1,
 burn x0.85/1/1.15, C1 x0.5/1/2) then measures the trim out of sample.
 
-``python -m pc_host.trim_calibration`` prints the calibration record that
-:data:`pc_host.thermal_trim.DEFAULT` keeps.
+``python -m pc_host.trim_calibration --write`` calibrates every point of a
+speed x load grid (about 6 minutes on two cores) and writes the package's
+``pc_host/data/thermal_trim.json``, which :data:`pc_host.thermal_trim.DEFAULT`
+loads.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ CAL_C1 = (0.6, 0.8, 1.25, 1.6)
 SLOPE_SPAN_DEG = 4.0
 SLOPE_CYCLES = 3000  # the slope is a small difference of two medians: average long
 SEED = 7919  # not the study's seeds
+MAP_RPM = (1000.0, 1500.0, 2000.0, 3000.0)
+MAP_KPA = (40.0, 55.0, 75.0)
 
 
 def held_features(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
@@ -54,18 +58,19 @@ def held_features(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
 
 
 def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
-              slope_cycles: int = SLOPE_CYCLES) -> dict:
-    """The calibration record and its data. ``cycles`` per run defaults to the
-    trim's window: regressing on features averaged as long as the live
-    observer averages them gives the least-squares predictor *for that
-    scatter* (its gains shrink as they should; a longer average here would
-    give gains too large for the live noise)."""
+              slope_cycles: int = SLOPE_CYCLES, rpm: float = 1500.0,
+              map_kpa: float = 55.0) -> dict:
+    """The trim point at one operating point, and its data. ``cycles`` per run
+    defaults to the trim's window: regressing on features averaged as long as
+    the live observer averages them gives the least-squares predictor *for
+    that scatter* (its gains shrink as they should; a longer average here
+    would give gains too large for the live noise)."""
     from pc_host.study import Disturbance, StudyConfig, _deterministic, _engine
-    from pc_host.thermal_trim import TrimCalibration
+    from pc_host.thermal_trim import TrimCalibration, TrimPoint
     from plant.engine import mbt
 
     cycles = TrimCalibration.window if cycles is None else cycles
-    cfg = StudyConfig(cycles=cycles, warmup=warmup)
+    cfg = StudyConfig(cycles=cycles, warmup=warmup, rpm=rpm, map_kpa=map_kpa)
     nominal = mbt(_deterministic(_engine(cfg)))
     r0 = nominal.ppp_deg
     f0, p0 = held_features(cfg, Disturbance(), r0, 0, slope_cycles)
@@ -85,23 +90,66 @@ def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
                          "ppp_est_mean_deg": p})
     dy, df = np.asarray(dy), np.asarray(df)
     gain, *_ = np.linalg.lstsq(df, dy, rcond=None)
-    fitted = df @ gain
-    record = TrimCalibration(ppp0_deg=p0, f0=tuple(map(float, f0)),
-                             slope_per_deg=tuple(map(float, slope)),
-                             gain_deg=tuple(map(float, gain)), rpm=cfg.rpm, map_kpa=cfg.map_kpa,
-                             window=cycles)
-    return {"calibration": record, "rows": rows,
-            "residual_sd_deg": float(np.std(dy - fitted)), "spread_sd_deg": float(np.std(dy)),
+    point = TrimPoint(ppp0_deg=round(p0, 4), f0=_rounded(f0), slope_per_deg=_rounded(slope),
+                      gain_deg=_rounded(gain))
+    return {"rpm": rpm, "map_kpa": map_kpa, "point": point, "rows": rows,
+            "residual_sd_deg": float(np.std(dy - df @ gain)), "spread_sd_deg": float(np.std(dy)),
             "cycles": cycles, "warmup": warmup}
 
 
-def main() -> None:
-    res = calibrate()
-    cal = res["calibration"]
-    print(f"residual sd {res['residual_sd_deg']:.2f} deg of a {res['spread_sd_deg']:.2f} deg "
-          f"spread over {len(res['rows'])} calibration engines", file=sys.stderr)
-    print(json.dumps(res["rows"], indent=1), file=sys.stderr)
-    print(repr(cal))
+def _rounded(x) -> tuple[float, ...]:
+    return tuple(float(f"{v:.5g}") for v in x)
+
+
+def _calibrate_at(point: tuple[float, float]) -> dict:
+    return calibrate(rpm=point[0], map_kpa=point[1])
+
+
+def calibrate_map(rpm=MAP_RPM, map_kpa=MAP_KPA, jobs: int = 2, progress=None):
+    """:func:`calibrate` at every speed x load point, on a process pool;
+    returns the calibration record and the per-point results."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pc_host.thermal_trim import TrimCalibration
+
+    grid = [(r, m) for m in map_kpa for r in rpm]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        results = []
+        for res in pool.map(_calibrate_at, grid):
+            results.append(res)
+            if progress:
+                progress(f"  {len(results)}/{len(grid)} {res['rpm']:g} rpm {res['map_kpa']:g} "
+                         f"kPa: residual {res['residual_sd_deg']:.2f} of "
+                         f"{res['spread_sd_deg']:.2f} deg")
+    points = tuple(tuple(results[j * len(rpm) + i]["point"] for i in range(len(rpm)))
+                   for j in range(len(map_kpa)))
+    return TrimCalibration(rpm=tuple(rpm), map_kpa=tuple(map_kpa), points=points), results
+
+
+def main(argv=None) -> None:
+    import argparse
+    from pathlib import Path
+
+    ap = argparse.ArgumentParser(description="calibrate the thermal reference trim")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--write", action="store_true",
+                    help="write pc_host/data/thermal_trim.json (else print it)")
+    args = ap.parse_args(argv)
+    cal, results = calibrate_map(jobs=args.jobs,
+                                 progress=lambda line: print(line, file=sys.stderr, flush=True))
+    text = json.dumps({"source": "python -m pc_host.trim_calibration (saab preset; per point "
+                                 "24 calibration engines x 3 runs of 400 cycles)",
+                       "residual_sd_deg": [[round(r["residual_sd_deg"], 3) for r in results]],
+                       "spread_sd_deg": [[round(r["spread_sd_deg"], 3) for r in results]],
+                       **cal.to_json()}, indent=1) + "\n"
+    if args.write:
+        path = Path(__file__).parent / "data" / "thermal_trim.json"
+        tmp = path.with_suffix(".json.partial")
+        tmp.write_text(text)
+        tmp.replace(path)
+        print(f"wrote {path}", file=sys.stderr)
+    else:
+        print(text, end="")
 
 
 if __name__ == "__main__":

@@ -16,9 +16,12 @@ from pc_host.thermal_trim import (
     FLOOR_UA,
     LATE_FROM_DEG,
     ReferenceTrim,
+    TrimCalibration,
     feature_level,
     thermal_features,
 )
+
+ANCHOR = DEFAULT.at(1500.0, 55.0)  # the calibration at the study's operating point
 
 THETA = np.arange(-33.0, 95.0)  # the DAQ's buffer: 128 samples 1 deg apart
 
@@ -61,7 +64,7 @@ def _feed(trim: ReferenceTrim, f, ref, n, rpm=1500.0, map_kpa=55.0):
 
 def test_trim_is_zero_for_the_nominal_engine_at_any_ppp():
     cal = DEFAULT
-    p0, f0, s = cal.ppp0_deg, np.array(cal.f0), np.array(cal.slope_per_deg)
+    p0, f0, s = ANCHOR.ppp0_deg, np.array(ANCHOR.f0), np.array(ANCHOR.slope_per_deg)
     assert _feed(ReferenceTrim(cal), f0, p0, cal.window) == pytest.approx(0.0, abs=1e-9)
     # 4 deg later, the features move by the PPP's own slope: still no trim
     assert _feed(ReferenceTrim(cal), f0 + 4 * s, p0 + 4, cal.window) == \
@@ -69,26 +72,55 @@ def test_trim_is_zero_for_the_nominal_engine_at_any_ppp():
 
 
 def test_less_thermal_current_means_a_later_reference_within_the_clamp():
-    cal = DEFAULT
-    f0 = np.array(cal.f0)
+    cal, p0 = DEFAULT, ANCHOR.ppp0_deg
+    f0 = np.array(ANCHOR.f0)
     trim = ReferenceTrim(cal)
-    assert _feed(trim, f0 - 0.05, cal.ppp0_deg, cal.min_cycles - 1) == 0.0  # not yet
-    later = _feed(trim, f0 - 0.05, cal.ppp0_deg, 1)
-    assert later == pytest.approx(-0.05 * sum(cal.gain_deg))
+    assert _feed(trim, f0 - 0.05, p0, cal.min_cycles - 1) == 0.0  # not yet
+    later = _feed(trim, f0 - 0.05, p0, 1)
+    assert later == pytest.approx(-0.05 * sum(ANCHOR.gain_deg))
     assert later > 0.0  # more heat lost: the optimum is later (Publ. 7 Table 4)
-    assert _feed(ReferenceTrim(cal), f0 - 5.0, cal.ppp0_deg, cal.window) == cal.max_trim_deg
-    assert _feed(ReferenceTrim(cal), f0 + 5.0, cal.ppp0_deg, cal.window) == -cal.max_trim_deg
+    assert _feed(ReferenceTrim(cal), f0 - 5.0, p0, cal.window) == cal.max_trim_deg
+    assert _feed(ReferenceTrim(cal), f0 + 5.0, p0, cal.window) == -cal.max_trim_deg
 
 
-def test_away_from_the_calibrated_point_the_trim_holds_off_and_forgets():
+def test_off_the_grid_the_trim_holds_off_and_a_new_point_starts_over():
     cal = DEFAULT
+    low = np.array(ANCHOR.f0) - 0.1
     trim = ReferenceTrim(cal)
-    assert _feed(trim, np.array(cal.f0) - 0.1, cal.ppp0_deg, cal.window) > 1.0
-    assert trim.update(cal.f0, cal.ppp0_deg, 3000.0, 55.0) == 0.0
-    assert trim.update(cal.f0, cal.ppp0_deg, 1500.0, math.nan) == 0.0
-    assert trim.off_point_cycles == 2 and not trim.features
-    # back at the point it starts over
-    assert _feed(trim, np.array(cal.f0) - 0.1, cal.ppp0_deg, cal.min_cycles - 1) == 0.0
+    assert _feed(trim, low, ANCHOR.ppp0_deg, cal.window) > 1.0
+    assert trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 6000.0, 55.0) == 0.0
+    assert trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 1500.0, math.nan) == 0.0
+    assert trim.off_point and trim.off_point_cycles == 2 and not trim.features
+    # back on the grid it starts over
+    assert _feed(trim, low, ANCHOR.ppp0_deg, cal.min_cycles - 1) == 0.0
+    assert not trim.off_point
+    # a move within the grid restarts the history, with that point's calibration
+    _feed(trim, low, ANCHOR.ppp0_deg, cal.window)
+    n = len(trim.features)
+    trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 1500.0 + cal.rpm_tol + 1.0, 55.0)
+    assert len(trim.features) == 1 < n and trim.point == cal.at(1500.0 + cal.rpm_tol + 1.0, 55.0)
+
+
+def test_calibration_is_bilinear_between_its_points_and_round_trips_as_json():
+    cal = DEFAULT
+    for j, m in enumerate(cal.map_kpa):
+        for i, r in enumerate(cal.rpm):
+            assert cal.at(r, m) == cal.points[j][i]
+    if len(cal.rpm) > 1:
+        r = 0.5 * (cal.rpm[0] + cal.rpm[1])
+        mid = cal.at(r, cal.map_kpa[0])
+        a, b = cal.points[0][0], cal.points[0][1]
+        assert mid.ppp0_deg == pytest.approx(0.5 * (a.ppp0_deg + b.ppp0_deg))
+        assert mid.gain_deg == pytest.approx(np.mean([a.gain_deg, b.gain_deg], axis=0))
+    assert cal.at(-1e4, 1e4) == cal.points[-1][0]  # clamped
+    assert TrimCalibration.from_json(cal.to_json()) == cal
+    bad = cal.to_json()
+    del bad["points"][0][0]["gain_deg"]
+    with pytest.raises(ValueError, match="thermal trim calibration: 'gain_deg'"):
+        TrimCalibration.from_json(bad)
+    bad = {**cal.to_json(), "points": [[]]}
+    with pytest.raises(ValueError, match="do not match"):
+        TrimCalibration.from_json(bad)
 
 
 def test_bad_calibration_records_are_refused():
@@ -101,14 +133,15 @@ def test_bad_calibration_records_are_refused():
 def test_adaptive_is_mapped_until_it_has_learnt_and_keeps_one_trim_per_cylinder():
     a, m = get_controller("adaptive"), get_controller("mapped")
     rng = np.random.default_rng(2)
-    low = tuple(np.array(DEFAULT.f0) - 0.1)  # this cylinder loses more heat
+    low = tuple(np.array(ANCHOR.f0) - 0.1)  # this cylinder loses more heat
     for n in range(DEFAULT.min_cycles - 1):
         u = ControlInput(1, n, 16.0 + rng.normal(0, 2), True, 16.0, 0.0, 1500.0, 55.0,
                          thermal=low)
         assert a.update(u) == m.update(u)
     for n in range(DEFAULT.min_cycles, 2 * DEFAULT.window):
         a.update(ControlInput(1, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=low))
-        a.update(ControlInput(2, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=DEFAULT.f0))
+        a.update(ControlInput(2, n, ANCHOR.ppp0_deg, True, 16.0, 0.0, 1500.0, 55.0,
+                              thermal=ANCHOR.f0))
     assert a.trims[1].trim_deg > 1.5
     assert abs(a.trims[2].trim_deg) < 0.2
     # a cycle without an ok estimate, or with the ECU's loop open, teaches nothing
@@ -151,24 +184,28 @@ def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
 SEEDS = (5, 6, 7)
 
 
-@pytest.fixture(scope="module")
-def heat_transfer_rows():
-    """Per controller, the C1 x0.5 and x2 rows of three seeds, in that order."""
+@pytest.fixture(scope="module", params=[(1500.0, 55.0), (1000.0, 55.0)],
+                ids=["1500rpm", "1000rpm"])
+def heat_transfer_rows(request):
+    """Per controller, the C1 x0.5 and x2 rows of three seeds, in that order,
+    at the study's operating point and at 1000 rpm (where heat transfer moves
+    the optimum most)."""
+    rpm, map_kpa = request.param
     cfg = StudyConfig(water=(0.0,), burn_scale=(1.0,), c1_scale=(0.5, 2.0), cycles=400,
-                      warmup=200)
+                      warmup=200, rpm=rpm, map_kpa=map_kpa)
     return {name: [r for seed in SEEDS
                    for r in efficiency(replace(cfg, controller=name, seed=seed))["rows"]]
-            for name in ("scheduled", "adaptive")}
+            for name in ("mapped", "adaptive")}
 
 
 def test_on_the_plant_the_trim_follows_heat_transfer_and_wins_work(heat_transfer_rows):
-    """C1 x0.5 moves the optimal PPP to ~13 deg, x2 to ~20 deg (Publ. 7 Table 4):
-    the fixed reference (16.1 deg) stays put, the trimmed one moves towards
+    """C1 x0.5 moves the optimal PPP ~3 deg earlier, x2 ~4 deg later (Publ. 7
+    Table 4): the mapped reference stays put, the trimmed one moves towards
     each optimum and loses less than half the work (these seeds and
     disturbance levels are not the calibration's). One run's trim scatters by
     about a degree (400 cycles of a noisy feature), so the figures are means
     over the seeds."""
-    fixed, trimmed = heat_transfer_rows["scheduled"], heat_transfer_rows["adaptive"]
+    fixed, trimmed = heat_transfer_rows["mapped"], heat_transfer_rows["adaptive"]
 
     def mean(rows, key, c1):
         return np.mean([r[key] for r in rows if r["c1_scale"] == c1])
