@@ -186,6 +186,7 @@ def figure(runs: dict, scenario: str, names: list[str], path: Path, span=None) -
 
     from pc_host.analysis import segment_starts, segment_zero_phase
     from pc_host.controller import lp_filter
+    from plant.figure_io import save_figure
 
     fig, axes = plt.subplots(len(names) + 1, 1, figsize=(10, 2.6 * (len(names) + 1)),
                              sharex=True)
@@ -218,9 +219,7 @@ def figure(runs: dict, scenario: str, names: list[str], path: Path, span=None) -
     axes[-1].grid(alpha=0.3)
     if span:
         axes[-1].set_xlim(*span)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, dpi=80)
 
 
 def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
@@ -233,6 +232,7 @@ def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
     import matplotlib.pyplot as plt
 
     from pc_host.plots import zero_phase_lp
+    from plant.figure_io import save_figure
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 6.4), sharex=True)
     gains = {}
@@ -260,9 +260,7 @@ def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
     axes[0].legend(fontsize=7, loc="upper left", ncol=3)
     axes[0].set_title("water-injection (Publ. 5 Fig. 16): controller off at 50 (grey), water "
                       "from 250 (dotted), on at 500; zero-phase filtered", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, dpi=80)
     return gains
 
 

@@ -244,15 +244,9 @@ def _points(buffers: Buffers) -> tuple[np.ndarray, list[str]]:
 
 
 def _save(fig, path: Path) -> Path:
-    """Lay out, write (never a half-written file under the final name) and close."""
-    import matplotlib.pyplot as plt
+    from plant.figure_io import save_figure
 
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
-    fig.savefig(tmp, dpi=80)
-    tmp.replace(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=80)
 
 
 def _unity(ax, lo: float, hi: float) -> None:

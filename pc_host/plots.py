@@ -20,6 +20,7 @@ from scipy.signal import butter, filtfilt  # noqa: E402
 
 from pc_host.analysis import read_cycles  # noqa: E402
 from pc_host.controller import lp_filter  # noqa: E402
+from plant.figure_io import save_figure  # noqa: E402
 
 
 def _spans(ax, x, mask, color, label):
@@ -74,8 +75,5 @@ def plot_experiment(csv_path: str | Path, out_dir: str | Path, title: str = "",
         _spans(ax, cyc, c["water_on"][sel] == 1, "tab:blue", "water on")
     if axes[1].get_legend_handles_labels()[0]:
         axes[1].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    out = Path(out_dir) / "experiment.png"
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    out = save_figure(fig, Path(out_dir) / "experiment.png", dpi=110)
     return out

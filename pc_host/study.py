@@ -493,6 +493,11 @@ def cmd_study(args: argparse.Namespace):
                      lambda line: print(line, file=sys.stderr, flush=True))
     if not args.json:
         print_table(res)
+    if args.plot:
+        from pc_host.study_plots import plot_efficiency
+
+        path = plot_efficiency(res, args.plot)
+        print(f"wrote {path}", file=sys.stderr)
     return res
 
 
@@ -502,6 +507,8 @@ def register(kinds) -> None:
                                             "against MBT and the open loop")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--plot", metavar="DIR",
+                   help="write DIR/efficiency_<controller>.png (optimum, PPP held, losses)")
     p.add_argument("--controller", help="host controller (default scheduled)")
     p.add_argument("--gain", type=_positive, help="controller gain (default 0.1)")
     p.add_argument("--ppp-ref", type=_reference,

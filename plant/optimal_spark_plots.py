@@ -15,6 +15,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from plant.figure_io import save_figure  # noqa: E402
+
 DPI = 90
 PANELS = (("theta_ig_deg", "MBT ignition θ_ig [° ATDC]"), ("ppp_deg", "PPP at MBT [° ATDC]"),
           ("mfb45_deg", "θ45 % at MBT [° ATDC]"), ("mfb50_deg", "θ50 % at MBT [° ATDC]"))
@@ -25,10 +27,7 @@ LINE_LABELS = {"dtd": "Δθd {:g}°", "c1": "C1 {:g}", "vcr": "V_cr {:g} %"}
 
 
 def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=DPI)
 
 
 def _column(points: list[dict], key: str) -> np.ndarray:

@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from plant.descriptors import CycleResult  # noqa: E402
+from plant.figure_io import save_figure  # noqa: E402
 
 
 def plot_cycle(path: str, cycle, channels=None) -> None:
@@ -46,9 +47,7 @@ def save_crank_angle_figure(fig, axes, path: str) -> None:
     """The shared x axis of the crank-angle figures, then save and close."""
     axes[-1].set_xlabel("crank angle [° ATDC]")
     axes[-1].set_xlim(-60, 100)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def plot_sweep(path: str, results: list[CycleResult], config) -> None:
@@ -72,6 +71,4 @@ def plot_sweep(path: str, results: list[CycleResult], config) -> None:
     a2.set_ylabel("PPP [° ATDC]")
     a2.set_xlabel("spark advance [° BTDC]")
     a2.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

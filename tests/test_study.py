@@ -201,3 +201,21 @@ def test_cli_calibrated_reference(capsys):
     # between the optima of C1 x1 (16.1 deg) and x2 (20.1 deg)
     assert 16.5 < res["ppp_ref_deg"] < 19.5
     assert res["reference"].startswith("calibrated")
+
+
+def test_efficiency_figure_is_written_whole(small, tmp_path):
+    import matplotlib.pyplot as plt
+
+    from pc_host.study_plots import plot_efficiency
+    from plant.figure_io import save_figure
+
+    _, res = small
+    path = plot_efficiency(res, tmp_path / "figs")
+    assert path.name == "efficiency_scheduled.png"
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in path.parent.iterdir()] == [path.name]  # no partial file left
+    # a write that fails leaves nothing behind and still closes the figure
+    fig = plt.figure()
+    with pytest.raises(OSError):
+        save_figure(fig, tmp_path / "missing-dir" / "x.png")
+    assert not plt.fignum_exists(fig.number)
