@@ -79,7 +79,8 @@ def load(args: argparse.Namespace):
     name = args.scenario or "water-injection"
     overrides = {"cycles": args.cycles, "seed": args.seed, "pace": args.pace,
                  "testcell.rpm": args.rpm, "host.controller": args.controller,
-                 "host.gain": args.gain, "plant.cylinders": args.cylinders}
+                 "host.gain": args.gain, "plant.cylinders": args.cylinders,
+                 "host.trim_calibration": getattr(args, "trim_calibration", None)}
     try:
         sc = load_scenario(name, section_types(), overrides, reserved=RESERVED)
     except ScenarioError as exc:
@@ -821,6 +822,9 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rpm", type=finite_float, help="engine speed (override)")
     g.add_argument("--controller", help="host controller (override), e.g. thesis")
     g.add_argument("--gain", type=finite_float, help="controller gain C (override)")
+    g.add_argument("--trim-calibration", metavar="FILE",
+                   help="adaptive controller: thermal-trim calibration file (default: the "
+                        "package's; python -m pc_host.trim_calibration --out FILE makes one)")
     g.add_argument("--seed", type=int, help="random seed (override)")
     g.add_argument("--out", help="output directory (default: out/<scenario>)")
 

@@ -26,6 +26,7 @@ from dbc import BufferAssembler, extend_cycle
 from dbc.runtime import NodeBase, acceptance_filters
 from pc_host.controller import ControlInput, get_controller
 from pc_host.estimators import get_estimator
+from pc_host.thermal_trim import load as load_trim_calibration
 from pc_host.thermal_trim import thermal_features
 from pc_host.truth import ppp_from_pressure
 
@@ -44,6 +45,7 @@ class HostConfig:
     feedback: str = "ion"  # "pressure": the lab's pressure-feedback mode
     buffer_timeout_s: float = 0.05
     heartbeat_period_s: float = 0.1
+    trim_calibration: str = ""  # adaptive controller: a calibration file ("" = the package's)
 
     def validate(self) -> None:
         get_estimator(self.estimator)
@@ -52,6 +54,8 @@ class HostConfig:
             raise ValueError(f"host: feedback must be 'ion' or 'pressure', not {self.feedback!r}")
         if not -10.0 <= self.ppp_ref_deg <= 60.0:
             raise ValueError("host: ppp_ref_deg must be within -10..60 deg ATDC")
+        if self.trim_calibration:
+            load_trim_calibration(self.trim_calibration)
 
 
 @dataclass
@@ -84,6 +88,8 @@ class HostNode(NodeBase):
         self.asm = BufferAssembler(self.faults, classic=classic)
         self.estimators: dict = {}  # one per cylinder: each keeps its own charge history
         self.controller = get_controller(config.controller, config.gain)
+        if config.trim_calibration and hasattr(self.controller, "calibration"):
+            self.controller.calibration = load_trim_calibration(config.trim_calibration)
         self.ppp_ref = config.ppp_ref_deg
         self.feedback = config.feedback
         self.pending_ref: list[tuple[int, float, str]] = []

@@ -227,17 +227,22 @@ class ReferenceTrim:
 
 
 def load(path=None) -> TrimCalibration:
-    """The calibration file (default: the package's ``data/thermal_trim.json``,
-    written by ``python -m pc_host.trim_calibration --write``)."""
+    """A calibration file (default: the package's ``data/thermal_trim.json``,
+    written by ``python -m pc_host.trim_calibration --write``; ``--out FILE``
+    writes one of your own). Any problem is one ``ValueError`` line naming it."""
     import json
     from importlib import resources
 
-    if path is None:
-        text = resources.files("pc_host").joinpath("data", "thermal_trim.json").read_text()
-    else:
-        with open(path) as f:
-            text = f.read()
-    return TrimCalibration.from_json(json.loads(text))
+    where = "the package's data/thermal_trim.json" if path is None else str(path)
+    try:
+        if path is None:
+            text = resources.files("pc_host").joinpath("data", "thermal_trim.json").read_text()
+        else:
+            with open(path) as f:
+                text = f.read()
+        return TrimCalibration.from_json(json.loads(text))
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"thermal trim calibration {where}: {exc}") from None
 
 
 DEFAULT = load()

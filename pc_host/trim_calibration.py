@@ -133,7 +133,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description="calibrate the thermal reference trim")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--write", action="store_true",
-                    help="write pc_host/data/thermal_trim.json (else print it)")
+                    help="write the package's pc_host/data/thermal_trim.json")
+    ap.add_argument("--out", metavar="FILE", help="write FILE (else print the JSON)")
     args = ap.parse_args(argv)
     cal, results = calibrate_map(jobs=args.jobs,
                                  progress=lambda line: print(line, file=sys.stderr, flush=True))
@@ -142,13 +143,14 @@ def main(argv=None) -> None:
                        "residual_sd_deg": [[round(r["residual_sd_deg"], 3) for r in results]],
                        "spread_sd_deg": [[round(r["spread_sd_deg"], 3) for r in results]],
                        **cal.to_json()}, indent=1) + "\n"
-    if args.write:
-        path = Path(__file__).parent / "data" / "thermal_trim.json"
-        tmp = path.with_suffix(".json.partial")
+    paths = ([Path(__file__).parent / "data" / "thermal_trim.json"] if args.write else []) + (
+        [Path(args.out)] if args.out else [])
+    for path in paths:
+        tmp = path.with_name(f".{path.name}.partial")
         tmp.write_text(text)
-        tmp.replace(path)
+        tmp.replace(path)  # never a half file under the real name
         print(f"wrote {path}", file=sys.stderr)
-    else:
+    if not paths:
         print(text, end="")
 
 

@@ -216,3 +216,31 @@ def test_on_the_plant_the_trim_follows_heat_transfer_and_wins_work(heat_transfer
     loss = "closed_loop_loss_pct"
     assert np.mean([r[loss] for r in trimmed]) < 0.6 * np.mean([r[loss] for r in fixed])
     assert max(r["closed_loop_sa_std_deg"] for r in trimmed) < 1.0
+
+
+def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_path, capsys):
+    import json
+
+    import ionspark
+    from pc_host.analysis import read_cycles
+
+    data = DEFAULT.to_json()
+    for row in data["points"]:
+        for p in row:
+            p["gain_deg"] = [0.0, 0.0]  # a calibration that never trims
+    good = tmp_path / "mine.json"
+    good.write_text(json.dumps(data))
+    out = tmp_path / "run"
+    argv = ["run", "--scenario", "reference-steps", "--cycles", "90", "--controller",
+            "adaptive", "--out", str(out), "--quiet", "--no-plots"]
+    assert ionspark.main([*argv, "--trim-calibration", str(good)]) == 0
+    c = read_cycles(out / "cycles.csv")
+    assert (c["reference_trim_deg"] == 0.0).all()
+
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"rpm": [1500.0], "map_kpa": [55.0], "points": [[{"ppp0_deg": 16}]]}')
+    for path, what in ((bad, "'f0'"), (tmp_path / "none.json", "No such file")):
+        capsys.readouterr()
+        assert ionspark.main([*argv, "--trim-calibration", str(path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(path) in err and what in err
