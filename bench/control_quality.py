@@ -117,7 +117,8 @@ def water_steps(c: dict, band: float = 1.0, hold: int = 10) -> list[dict]:
         sel = c["cylinder"] == cyl
         true = np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel])
         lp = np.array(lp_filter(true))
-        ref = reference_target(c["ppp_ref_deg"][sel], c["ppp_ref_used_deg"][sel])
+        used = c["ppp_ref_used_deg"][sel] if "ppp_ref_used_deg" in c else None
+        ref = reference_target(c["ppp_ref_deg"][sel], used)
         sa, water = c["spark_advance_deg"][sel], c["water_on"][sel]
         edges = list(np.flatnonzero(np.diff(water)) + 1)
         zp = segment_zero_phase(true, [0] + edges)

@@ -87,13 +87,16 @@ def segment_zero_phase(ppp_true, starts: list[int]) -> np.ndarray:
 
 def reference_target(ppp_ref, ppp_ref_used=None) -> np.ndarray:
     """Per cycle, the reference the loop was holding: the host's reported one
-    (``HostReference``: map shift and thermal trim included) where it is
-    known, else the commanded one."""
+    (``HostReference``: map shift and thermal trim included). A cycle without
+    a report keeps the last report's offset from the commanded reference (a
+    lost frame is not a jump); before the first report, the commanded one."""
     ref = np.asarray(ppp_ref, float)
     if ppp_ref_used is None:
         return ref
-    used = np.asarray(ppp_ref_used, float)
-    return np.where(np.isfinite(used), used, ref)
+    offset = np.asarray(ppp_ref_used, float) - ref
+    last = np.where(np.isfinite(offset), np.arange(offset.size), -1)
+    np.maximum.accumulate(last, out=last)
+    return ref + np.where(last >= 0, offset[np.maximum(last, 0)], 0.0)
 
 
 def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float = BAND_DEG,

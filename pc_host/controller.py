@@ -62,7 +62,7 @@ class ControlInput:
     # pc_host.thermal_trim.thermal_features of the cycle's ion current (None: not
     # computed, or the estimate is not ok); only the ``adaptive`` controller reads it
     thermal: tuple[float, float] | None = None
-    closed_loop: bool = True  # the ECU applied the loop's correction this cycle
+    closed_loop: bool = True  # the ECU ran this cycle on the loop's correction (no fallback)
 
 
 class Controller:
@@ -81,6 +81,13 @@ class Controller:
     def trim_report(self, cylinder: int) -> tuple[float, str, int]:
         """(thermal trim deg, its state, cycles averaged): see ``adaptive``."""
         return 0.0, "none", 0
+
+    #: whether ``update`` reads ``ControlInput.thermal`` (the host computes it only then)
+    uses_thermal_features = False
+
+    def summary(self) -> dict:
+        """What the controller learnt, for summary.json (nothing, for most)."""
+        return {}
 
 
 class ThesisController(Controller):
@@ -270,23 +277,41 @@ class MappedController(ScheduledController):
         return super().update(u)
 
 
+SETTLE_SKIP_CYCLES = 20  # after a switch-on or a reference step: the PPP is still moving
+
+
 class AdaptiveController(MappedController):
     """``mapped`` + each cylinder's reference trimmed by its heat loss as the
-    thermal ion current shows it (:mod:`pc_host.thermal_trim`)."""
+    thermal ion current shows it (:mod:`pc_host.thermal_trim`). It learns
+    from ok cycles that the ECU ran on the loop's correction (closed loop, no
+    fallback), not in the ``SETTLE_SKIP_CYCLES`` after a switch-on or a step of
+    the commanded reference, where the PPP is far from where it settles."""
 
     name = "adaptive"
     uses_thermal_features = True
-    calibration: TrimCalibration = DEFAULT_TRIM
 
-    def __init__(self, gain: float = 0.1):
+    def __init__(self, gain: float = 0.1, calibration: TrimCalibration | None = None):
         super().__init__(gain)
+        self.calibration = DEFAULT_TRIM if calibration is None else calibration
         self.trims: dict[int, ReferenceTrim] = {}
+        self._settling: dict[int, int] = {}  # cycles still skipped, per cylinder
+        self._last: dict[int, tuple[bool, float]] = {}  # (closed loop, commanded reference)
+
+    def _learns(self, u: ControlInput) -> bool:
+        was_closed, was_ref = self._last.get(u.cylinder, (False, u.ppp_ref_deg))
+        self._last[u.cylinder] = (u.closed_loop, u.ppp_ref_deg)
+        left = self._settling.get(u.cylinder, 0)
+        if (u.closed_loop and not was_closed) or \
+                abs(u.ppp_ref_deg - was_ref) >= self.settings.step_min_deg:
+            left = SETTLE_SKIP_CYCLES
+        self._settling[u.cylinder] = max(left - 1, 0)
+        return u.estimate_ok and u.closed_loop and left == 0
 
     def update(self, u: ControlInput) -> float:
         trim = self.trims.get(u.cylinder)
         if trim is None:
             trim = self.trims[u.cylinder] = ReferenceTrim(self.calibration)
-        learn = u.estimate_ok and u.closed_loop
+        learn = self._learns(u)
         shift = trim.update(u.thermal if learn else None, u.ppp_est_deg, u.rpm, u.map_kpa)
         return super().update(replace(u, ppp_ref_deg=u.ppp_ref_deg + shift))
 
@@ -295,13 +320,13 @@ class AdaptiveController(MappedController):
         if t is None:
             return 0.0, "learning", 0
         state = ("off_point" if t.off_point else
-                 "active" if len(t.features) >= t.cal.min_cycles else "learning")
-        return t.trim_deg, state, len(t.features)
+                 "active" if t.count >= t.cal.min_cycles else "learning")
+        return t.trim_deg, state, t.count
 
     def summary(self) -> dict:
         """Per cylinder: the trim now, the cycles it averages, the cycles held
-        off away from the calibrated operating point (for summary.json)."""
-        return {str(c): {"thermal_trim_deg": t.trim_deg, "cycles_averaged": len(t.features),
+        off the calibrated grid (for summary.json)."""
+        return {str(c): {"thermal_trim_deg": t.trim_deg, "cycles_averaged": t.count,
                          "off_point_cycles": t.off_point_cycles}
                 for c, t in sorted(self.trims.items())}
 
@@ -311,13 +336,15 @@ CONTROLLERS: dict[str, type[Controller]] = {
                         ScheduledController, MappedController, AdaptiveController)}
 
 
-def get_controller(name: str, gain: float | None = None) -> Controller:
+def get_controller(name: str, gain: float | None = None, **options) -> Controller:
+    """The controller ``name``; ``options`` go to its constructor (the
+    ``adaptive`` one takes ``calibration``)."""
     try:
         cls = CONTROLLERS[name]
     except KeyError:
         raise ValueError(
             f"unknown controller {name!r} (known: {', '.join(sorted(CONTROLLERS))})") from None
-    return cls() if gain is None else cls(gain)
+    return cls(**options) if gain is None else cls(gain, **options)
 
 
 def lp_filter(values, a: float = 0.9):

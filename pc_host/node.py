@@ -24,10 +24,10 @@ import numpy as np
 
 from dbc import BufferAssembler, extend_cycle
 from dbc.runtime import NodeBase, acceptance_filters
-from pc_host.controller import ControlInput, get_controller
+from pc_host.controller import CONTROLLERS, ControlInput, get_controller
 from pc_host.estimators import get_estimator
+from pc_host.thermal_trim import check_buffer_angles, thermal_features
 from pc_host.thermal_trim import load as load_trim_calibration
-from pc_host.thermal_trim import thermal_features
 from pc_host.truth import ppp_from_pressure
 
 PA_PER_BAR = 1e5
@@ -55,6 +55,9 @@ class HostConfig:
         if not -10.0 <= self.ppp_ref_deg <= 60.0:
             raise ValueError("host: ppp_ref_deg must be within -10..60 deg ATDC")
         if self.trim_calibration:
+            if not getattr(CONTROLLERS.get(self.controller), "uses_thermal_features", False):
+                raise ValueError(f"host: trim_calibration is for the adaptive controller, "
+                                 f"not {self.controller!r}")
             load_trim_calibration(self.trim_calibration)
 
 
@@ -87,9 +90,10 @@ class HostNode(NodeBase):
                                  else max(config.buffer_timeout_s, LOCKSTEP_BUFFER_TIMEOUT_S))
         self.asm = BufferAssembler(self.faults, classic=classic)
         self.estimators: dict = {}  # one per cylinder: each keeps its own charge history
-        self.controller = get_controller(config.controller, config.gain)
-        if config.trim_calibration and hasattr(self.controller, "calibration"):
-            self.controller.calibration = load_trim_calibration(config.trim_calibration)
+        options = ({"calibration": load_trim_calibration(config.trim_calibration)}
+                   if config.trim_calibration else {})
+        self.controller = get_controller(config.controller, config.gain, **options)
+        self._report_limits = self._check_reference_report(classic)
         self.ppp_ref = config.ppp_ref_deg
         self.feedback = config.feedback
         self.pending_ref: list[tuple[int, float, str]] = []
@@ -175,7 +179,7 @@ class HostNode(NodeBase):
             "estimate_minus_pressure_ppp_rms_deg": float(np.sqrt(np.mean(err**2))),
             "faults": self.faults.as_dict(),
             **({"reference_trim": self.controller.summary()}
-               if hasattr(self.controller, "summary") else {}),
+               if self.controller.summary() else {}),
         }
 
     # ------------------------------------------------------------ internals
@@ -254,13 +258,14 @@ class HostNode(NodeBase):
         applied = float(cyc.spark["Correction"]) if cyc.spark is not None else 0.0
         ok = status == "ok" and math.isfinite(ppp)
         thermal = None
-        if ok and cyc.ion is not None and getattr(self.controller, "uses_thermal_features", False):
-            thermal = thermal_features(cyc.angles, cyc.ion)
+        if ok and cyc.ion is not None and self.controller.uses_thermal_features:
+            thermal = thermal_features(cyc.angles, cyc.ion)  # angles checked at start
         correction = self.controller.update(ControlInput(
             cyc.cylinder, cyc.cycle, ppp, ok, self.ppp_ref, applied,
             rpm=cyc.rpm if cyc.rpm is not None else math.nan,
             map_kpa=cyc.extra.get("map_kpa", math.nan), thermal=thermal,
-            closed_loop=bool(cyc.spark["ClosedLoop"]) if cyc.spark is not None else False))
+            closed_loop=(cyc.spark is not None and bool(cyc.spark["ClosedLoop"])
+                         and not cyc.spark["Fallback"])))
         self.estimates += 1
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
         msg = self.enc.encode("HostCorrection", {
@@ -270,13 +275,37 @@ class HostNode(NodeBase):
         self.latency_ms.append((self.perf() - t_rx) * 1e3)
         return [msg, *self._reference_report(cyc)]
 
+    def _check_reference_report(self, classic: bool) -> dict[str, tuple[float, float]]:
+        """The DBC's ranges of HostReference's values (what is sent is clamped
+        to them: it is a report, not a command), after checking that the
+        controller's trim fits in its signal and that the ion buffers cover
+        the thermal-feature windows."""
+        msg = self.rx.contract.message("HostReference")
+        limits = {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals
+                  if s.name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
+        cal = getattr(self.controller, "calibration", None)
+        if cal is not None and cal.max_trim_deg > limits["ReferenceTrim"][1]:
+            raise ValueError(f"host: thermal trim max_trim_deg {cal.max_trim_deg:g} exceeds "
+                             f"HostReference.ReferenceTrim's {limits['ReferenceTrim'][1]:g}")
+        if self.controller.uses_thermal_features:
+            check_buffer_angles(self.rx.contract.buffer("ion", classic=classic).angles())
+        return limits
+
     def _reference_report(self, cyc: _Cycle) -> list:
-        """``HostReference``: what the controller held this cycle's PPP to."""
+        """``HostReference``: what the controller held this cycle's PPP to
+        (none while the reference itself is not a number)."""
         used = self.controller.reference_used(cyc.cylinder)
         used = self.ppp_ref if used is None else used
         if not math.isfinite(used):
             return []
         trim, state, averaged = self.controller.trim_report(cyc.cylinder)
+
+        def clamp(name: str, value: float) -> float:
+            lo, hi = self._report_limits[name]
+            return min(max(value, lo), hi)
+
         return [self.enc.encode("HostReference", {
-            "Cylinder": cyc.cylinder, "Cycle": cyc.cycle, "PppReferenceUsed": used,
-            "ReferenceTrim": trim, "TrimState": state, "TrimCycles": min(averaged, 2047)})]
+            "Cylinder": cyc.cylinder, "Cycle": cyc.cycle,
+            "PppReferenceUsed": clamp("PppReferenceUsed", used),
+            "ReferenceTrim": clamp("ReferenceTrim", trim), "TrimState": state,
+            "TrimCycles": clamp("TrimCycles", averaged)})]

@@ -7,53 +7,62 @@ cylinder's heat loss differs from the calibration. The loss of heat shows in
 the peak pressure and temperature at a given PPP, and the post-flame (thermal)
 ion current is thermal ionisation of the burned gas near the plug, which grows
 steeply with that temperature and pressure (Publ. 1 eq. 1, Saha). Averaged
-over a couple of hundred cycles, the post-flame current at the PPP the loop
-holds tells a cylinder that loses more heat (less current: the optimum is
-later) from one that loses less.
+over a few hundred cycles, the post-flame current at the PPP the cylinder had
+tells a cylinder that loses more heat (less current: the optimum is later)
+from one that loses less.
 
-The observer, per cylinder:
+The observer, per cylinder, with the calibration point P(op) of the cycle's
+speed and load:
 
-    f_k        = thermal_features(theta, ion)   (ln of post-flame peak and late charge)
-    f_bar      = feature_level of f over the last ``window`` ok closed-loop cycles
-    p_bar      = mean PPP estimate of those cycles
-    f_corr     = f_bar - s (p_bar - p0)          (the PPP itself moves f by s per deg)
-    trim_deg   = clip(b . (f_corr - f0), +-max_trim_deg)
+    f_k      = thermal_features(theta, ion)   (ln post-flame peak, ln late charge)
+    d_k      = f_k - f0(op_k) - s(op_k) (p_k - p0(op_k))
+               (p_k: the cycle's PPP estimate; the PPP itself moves f by s per deg)
+    d_bar    = feature_level of d over the last ``window`` learning cycles (n of them)
+    trim_deg = clip(shrink(n) * b(op) . d_bar, +-max_trim_deg)
 
-The correction uses the PPP the cylinder had (its estimate), not the
-reference: right through a switch-on, a clamp that keeps the loop off its
-reference, or a reference step. ``p0`` and ``f0`` (the nominal engine held at
-the calibration's reference), ``s`` and ``b`` come from
-:func:`pc_host.trim_calibration.calibrate`, which runs the closed loop on the
-plant over a calibration set of disturbances (not the study's grid) and
-regresses the optimal PPP on the features, as a test-cell calibration would.
-They are kept here as data, so the host does not import the plant. The
-calibration holds at its operating point: elsewhere (outside the speed and load
-tolerances) the trim holds off, its history is cleared and the cycles are counted.
+Each cycle is compared with the nominal engine *at its own* operating point and
+PPP, so a drift of load or speed, a switch-on transient or a reference step
+does not read as heat loss. ``f0``, ``p0`` (the nominal engine held at its MBT
+PPP), ``s``, ``b`` and the scatter ratio behind ``shrink`` come from
+:func:`pc_host.trim_calibration.calibrate_map`, which runs the closed loop on
+the plant over a calibration set of disturbances and regresses the optimal PPP
+on ``d_bar``, as a test-cell calibration would. They are data here
+(``data/thermal_trim.json``), so the host does not import the plant.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 PEAK_WINDOW_DEG = (8.0, 30.0)  # deg ATDC: where the post-flame hump peaks
 LATE_FROM_DEG = 25.0  # deg ATDC: the post-flame tail, flame front long gone
 FLOOR_UA = 1e-2  # below the ADC's resolution: a missing hump is "very small", not -inf
-
-
+N_FEATURES = 2
 TRIM_FRACTION = 0.2  # cut from each end before averaging: weak humps are the low tail
 
 
-def feature_level(samples) -> np.ndarray:
-    """The level of each feature over many cycles: the mean of the middle 60 %
-    (a weak or missing post-flame hump gives a far outlier low; the median
-    would need ~1.4x the cycles of this for the same scatter)."""
-    from scipy.stats import trim_mean
+def feature_level(samples: np.ndarray) -> np.ndarray:
+    """The level of each column over many cycles: the mean of the middle 60 %
+    (the same cut as ``scipy.stats.trim_mean(x, 0.2)``; a weak or missing
+    post-flame hump gives a far outlier low, and the median would need ~1.4x
+    the cycles of this for the same scatter)."""
+    a = np.asarray(samples, dtype=float)
+    n = a.shape[0]
+    cut = int(TRIM_FRACTION * n)
+    return np.sort(a, axis=0)[cut:n - cut].mean(axis=0)
 
-    return np.asarray(trim_mean(np.asarray(samples, dtype=float), TRIM_FRACTION, axis=0))
+
+def check_buffer_angles(theta_deg: np.ndarray) -> None:
+    """ValueError unless a buffer on these angles covers both feature windows."""
+    theta = np.asarray(theta_deg, dtype=float)
+    if not (theta.size >= 2 and theta[0] <= PEAK_WINDOW_DEG[0]
+            and theta[-1] >= PEAK_WINDOW_DEG[1] and theta[-1] > LATE_FROM_DEG):
+        raise ValueError(f"ion buffer {theta[0]:g}..{theta[-1]:g} deg does not cover "
+                         f"the post-flame windows ({PEAK_WINDOW_DEG[0]:g}..{PEAK_WINDOW_DEG[1]:g}"
+                         f" and after {LATE_FROM_DEG:g} deg ATDC)")
 
 
 def thermal_features(theta_deg: np.ndarray, ion_ua: np.ndarray) -> tuple[float, float]:
@@ -64,33 +73,60 @@ def thermal_features(theta_deg: np.ndarray, ion_ua: np.ndarray) -> tuple[float, 
     spacing. Both floored at :data:`FLOOR_UA` before the log."""
     theta = np.asarray(theta_deg, dtype=float)
     ion = np.asarray(ion_ua, dtype=float)
-    lo, hi = np.searchsorted(theta, PEAK_WINDOW_DEG[0]), np.searchsorted(theta, PEAK_WINDOW_DEG[1],
-                                                                           side="right")
+    check_buffer_angles(theta)
+    if ion.shape != theta.shape:
+        raise ValueError(f"ion buffer: {ion.size} samples on {theta.size} angles")
+    lo = np.searchsorted(theta, PEAK_WINDOW_DEG[0])
+    hi = np.searchsorted(theta, PEAK_WINDOW_DEG[1], side="right")
     late = np.searchsorted(theta, LATE_FROM_DEG, side="right")
-    if hi <= lo or late >= theta.size:
-        raise ValueError(f"ion buffer {theta[0]:g}..{theta[-1]:g} deg does not cover "
-                         f"the post-flame windows")
     step = (theta[-1] - theta[0]) / (theta.size - 1)
     peak = float(np.max(ion[lo:hi]))
     charge = float(np.sum(np.maximum(ion[late:], 0.0))) * step
     return math.log(max(peak, FLOOR_UA)), math.log(max(charge, FLOOR_UA))
 
 
+def _finite_pair(name: str, value) -> tuple[float, ...]:
+    v = tuple(float(x) for x in value)
+    if len(v) != N_FEATURES or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{name} must be {N_FEATURES} finite numbers, got {value!r}")
+    return v
+
+
 @dataclass(frozen=True)
 class TrimPoint:
     """The calibration at one operating point (see the module doc)."""
 
-    ppp0_deg: float  # mean PPP estimate of the nominal engine held at the reference, deg ATDC
-    f0: tuple[float, float]  # features of the nominal engine held there
-    slope_per_deg: tuple[float, float]  # d f / d PPP (estimate) at the nominal engine
-    gain_deg: tuple[float, float]  # b: deg of optimal PPP per unit of feature
+    ppp0_deg: float  # mean PPP estimate of the nominal engine held at its MBT PPP, deg ATDC
+    f0: tuple[float, ...]  # feature levels of the nominal engine held there
+    slope_per_deg: tuple[float, ...]  # d f / d PPP (estimate) at the nominal engine
+    gain_deg: tuple[float, ...]  # b: deg of optimal PPP per unit of feature offset
+    noise_cycles: float = 0.0  # per-cycle scatter over engine-to-engine spread of b.d
 
-    def trim(self, f_bar, p_bar: float) -> float:
-        return float(sum(b * (f - s * (p_bar - self.ppp0_deg) - f0) for b, f, s, f0 in
-                         zip(self.gain_deg, f_bar, self.slope_per_deg, self.f0, strict=True)))
+    def __post_init__(self):
+        for name in ("f0", "slope_per_deg", "gain_deg"):
+            object.__setattr__(self, name, _finite_pair(name, getattr(self, name)))
+        for name in ("ppp0_deg", "noise_cycles"):
+            value = float(getattr(self, name))
+            if not math.isfinite(value) or (name == "noise_cycles" and value < 0.0):
+                raise ValueError(f"{name} must be finite (noise_cycles >= 0), got {value!r}")
+            object.__setattr__(self, name, value)
+
+    def offset(self, features, ppp_est_deg: float) -> np.ndarray:
+        """d_k: the cycle's features against the nominal engine's at its PPP."""
+        return (np.asarray(features, dtype=float) - np.asarray(self.f0)
+                - np.asarray(self.slope_per_deg) * (ppp_est_deg - self.ppp0_deg))
+
+    def trim(self, level: np.ndarray, n: int, window: int) -> float:
+        """b . level, shrunk for averaging n cycles instead of ``window``: the
+        gains are least squares for the scatter of a ``window``-cycle level;
+        with fewer cycles the scatter is larger and the best gain smaller
+        (b_n = b (1 + r/window) / (1 + r/n), r = ``noise_cycles``)."""
+        r = self.noise_cycles
+        shrink = (1.0 + r / window) / (1.0 + r / n)
+        return shrink * float(np.dot(self.gain_deg, level))
 
 
-_POINT_FIELDS = ("ppp0_deg", "f0", "slope_per_deg", "gain_deg")
+_POINT_FIELDS = tuple(f.name for f in fields(TrimPoint))
 
 
 @dataclass(frozen=True)
@@ -101,22 +137,29 @@ class TrimCalibration:
     The trim holds off outside the grid (by more than ``rpm_tol`` /
     ``map_tol_kpa``). Within it, a cylinder's history restarts when its
     operating point has moved by more than those tolerances from where the
-    history began: the features' levels belong to an operating point."""
+    history began (each cycle is normalised at its own point; the restart is
+    for the heat loss itself, which is not the same everywhere)."""
 
     rpm: tuple[float, ...]
     map_kpa: tuple[float, ...]
     points: tuple[tuple[TrimPoint, ...], ...]
     rpm_tol: float = 150.0
     map_tol_kpa: float = 6.0
-    window: int = 400  # ok cycles averaged
+    window: int = 400  # learning cycles averaged
     min_cycles: int = 60  # before this many the trim stays 0
     max_trim_deg: float = 6.0
 
     def __post_init__(self):
-        if not (self.window >= self.min_cycles >= 1):
-            raise ValueError("thermal trim: need window >= min_cycles >= 1")
-        if not self.max_trim_deg > 0.0:
-            raise ValueError("thermal trim: max_trim_deg must be positive")
+        if not self.rpm or not self.map_kpa:
+            raise ValueError("thermal trim: empty speed or load axis")
+        axes = (*self.rpm, *self.map_kpa, self.rpm_tol, self.map_tol_kpa, self.max_trim_deg)
+        if not all(math.isfinite(x) for x in axes):
+            raise ValueError("thermal trim: axes, tolerances and max_trim_deg must be finite")
+        if not (self.rpm_tol > 0.0 and self.map_tol_kpa > 0.0 and self.max_trim_deg > 0.0):
+            raise ValueError("thermal trim: tolerances and max_trim_deg must be positive")
+        if not (isinstance(self.window, int) and isinstance(self.min_cycles, int)
+                and self.window >= self.min_cycles >= 1):
+            raise ValueError("thermal trim: need integers window >= min_cycles >= 1")
         if (len(self.points) != len(self.map_kpa)
                 or any(len(row) != len(self.rpm) for row in self.points)):
             raise ValueError("thermal trim: points do not match the speed x load axes")
@@ -150,10 +193,8 @@ class TrimCalibration:
     @classmethod
     def from_json(cls, data: dict) -> TrimCalibration:
         try:
-            points = tuple(tuple(TrimPoint(float(p["ppp0_deg"]), tuple(map(float, p["f0"])),
-                                           tuple(map(float, p["slope_per_deg"])),
-                                           tuple(map(float, p["gain_deg"]))) for p in row)
-                           for row in data["points"])
+            points = tuple(tuple(TrimPoint(**{k: p[k] for k in _POINT_FIELDS if k in p})
+                                 for p in row) for row in data["points"])
             return cls(rpm=tuple(map(float, data["rpm"])),
                        map_kpa=tuple(map(float, data["map_kpa"])), points=points,
                        **{k: data[k] for k in ("rpm_tol", "map_tol_kpa", "window",
@@ -171,11 +212,14 @@ def _cell(axis: tuple[float, ...], x: float) -> tuple[int, float]:
     return i, (x - axis[i]) / (axis[i + 1] - axis[i])
 
 
-def _weighted(values: list, weights: list[float]):
+def _weighted(values: list, weights: list[float]) -> float | tuple[float, ...]:
     if isinstance(values[0], tuple):
         return tuple(float(sum(w * v[k] for v, w in zip(values, weights, strict=True)))
                      for k in range(len(values[0])))
     return float(sum(w * v for v, w in zip(values, weights, strict=True)))
+
+
+_POINT_CACHE = 16  # operating points remembered per cylinder (EngineState is quantised)
 
 
 @dataclass
@@ -183,28 +227,42 @@ class ReferenceTrim:
     """The observer of one cylinder: feed every cycle, read the trim."""
 
     cal: TrimCalibration
-    features: deque = field(default_factory=deque)
-    ppps: deque = field(default_factory=deque)
     trim_deg: float = 0.0
     off_point_cycles: int = 0
-    off_point: bool = False  # the last cycle was outside the calibrated grid
-    anchor: tuple[float, float] | None = None  # operating point the history is of
-    point: TrimPoint | None = None  # the calibration there
+    off_point: bool = False  # the last cycle with a known operating point was off the grid
+    anchor: tuple[float, float] | None = None  # operating point the history began at
+    count: int = 0  # learning cycles in the window
+    _ring: np.ndarray = field(default_factory=lambda: np.empty((0, N_FEATURES)))
+    _head: int = 0
+    _points: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self._ring = np.empty((self.cal.window, N_FEATURES))
 
     def _restart(self, anchor: tuple[float, float] | None) -> None:
-        self.features.clear()
-        self.ppps.clear()
+        self.count = self._head = 0
         self.trim_deg = 0.0
         self.anchor = anchor
-        self.point = None if anchor is None else self.cal.at(*anchor)
+
+    def _point(self, rpm: float, map_kpa: float) -> TrimPoint:
+        key = (rpm, map_kpa)
+        point = self._points.get(key)
+        if point is None:
+            if len(self._points) >= _POINT_CACHE:
+                self._points.clear()
+            point = self._points[key] = self.cal.at(rpm, map_kpa)
+        return point
 
     def update(self, features: tuple[float, float] | None, ppp_est_deg: float,
                rpm: float, map_kpa: float) -> float:
-        """Take one cycle (``features`` None: not an ok closed-loop cycle) with
-        its PPP estimate, and return the trim to add to the next reference."""
+        """Take one cycle (``features`` None: not a cycle to learn from) with
+        its PPP estimate and operating point, and return the trim to add to the
+        next reference. An unknown operating point (NaN) teaches nothing and
+        changes nothing: one lost EngineState frame must not undo 400 cycles."""
         cal = self.cal
-        self.off_point = not (math.isfinite(rpm) and math.isfinite(map_kpa)
-                              and cal.covers(rpm, map_kpa))
+        if not (math.isfinite(rpm) and math.isfinite(map_kpa)):
+            return self.trim_deg
+        self.off_point = not cal.covers(rpm, map_kpa)
         if self.off_point:
             # Off the calibrated grid: nothing learnt applies.
             self.off_point_cycles += 1
@@ -212,17 +270,16 @@ class ReferenceTrim:
             return 0.0
         if self.anchor is None or cal.moved(self.anchor, (rpm, map_kpa)):
             self._restart((rpm, map_kpa))
-        if (features is not None and math.isfinite(ppp_est_deg)
-                and all(math.isfinite(x) for x in features)):
-            self.features.append(features)
-            self.ppps.append(ppp_est_deg)
-            if len(self.features) > cal.window:
-                self.features.popleft()
-                self.ppps.popleft()
-        if len(self.features) < cal.min_cycles:
+        if (features is None or not math.isfinite(ppp_est_deg)
+                or not all(math.isfinite(x) for x in features)):
             return self.trim_deg
-        trim = self.point.trim(feature_level(self.features), float(np.mean(self.ppps)))
-        self.trim_deg = min(max(trim, -cal.max_trim_deg), cal.max_trim_deg)
+        point = self._point(rpm, map_kpa)
+        self._ring[self._head] = point.offset(features, ppp_est_deg)
+        self._head = (self._head + 1) % cal.window
+        self.count = min(self.count + 1, cal.window)
+        if self.count >= cal.min_cycles:
+            trim = point.trim(feature_level(self._ring[:self.count]), self.count, cal.window)
+            self.trim_deg = min(max(trim, -cal.max_trim_deg), cal.max_trim_deg)
         return self.trim_deg
 
 

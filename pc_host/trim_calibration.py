@@ -1,25 +1,29 @@
 """Calibrate the thermal-ion-current reference trim (:mod:`pc_host.thermal_trim`).
 
-What a test cell would do, on the plant: hold the PPP at ``r0`` with the
-closed loop (the ``scheduled`` controller, the real ECU and host nodes of
+What a test cell would do, on the plant, at each point of a speed x load grid:
+hold the PPP at the nominal engine's MBT PPP with the closed loop (the
+``scheduled`` controller, the real ECU and host nodes of
 :class:`pc_host.study.OfflineLoop`) on engines with a calibration set of
-disturbances, record the levels of the thermal features of the ion buffers, find
-each engine's MBT by a spark search (the pressure sensor's job in a real
-cell), and regress how far the optimal PPP is from the nominal engine's on
-how far the features are from the nominal engine's (least squares through the
-origin: the nominal engine gets no trim). The features' own dependence on the
-PPP (``s``, per degree of the PPP estimate) comes from the nominal engine
-held at r0 - 4 and r0 + 4 deg; the engines' features are corrected by it for
-where their estimated PPP sat.
+disturbances, record each ok cycle's thermal features and PPP estimate, find
+each engine's MBT by a spark search (the pressure sensor's job in a real cell),
+and regress how far the optimal PPP is from the nominal engine's on the level
+of the cycles' feature offsets d_k (least squares through the origin: the
+nominal engine gets no trim). The nominal engine held 4 deg either side gives
+the features' own slope in the PPP, ``s``; repeats of each engine on other
+seeds give the scatter ratio ``noise_cycles`` (see ``TrimPoint.trim``) and a
+leave-one-engine-out residual; where that is no smaller than the spread of the
+optimal PPP itself, the point gets no trim (zero gains).
 
-The calibration set is not the efficiency study's grid: water 0/0.5/1, burn
-x0.9/x1.1, C1 x0.6/0.8/1.25/1.6, three runs each on its own seeds; the study's grid (water 0/1,
-burn x0.85/1/1.15, C1 x0.5/1/2) then measures the trim out of sample.
+The calibration engines are not the efficiency study's: water 0.25/0.75, burn
+x0.9/x1.1, C1 x0.6/0.8/1.25/1.6, three runs each on seeds of their own; the
+study's grid (water 0/1, burn x0.85/1/1.15, C1 x0.5/1/2: C1 outside the
+calibration's range) measures the trim out of sample. Shared by construction:
+the nominal engine, which defines "no trim".
 
-``python -m pc_host.trim_calibration --write`` calibrates every point of a
-speed x load grid (about 6 minutes on two cores) and writes the package's
+``python -m pc_host.trim_calibration --write`` calibrates every grid point
+(about 5 minutes on two cores) and writes the package's
 ``pc_host/data/thermal_trim.json``, which :data:`pc_host.thermal_trim.DEFAULT`
-loads.
+loads; ``--out FILE`` writes another file.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from dataclasses import replace
 
 import numpy as np
 
-CAL_WATER = (0.0, 0.5, 1.0)
+CAL_WATER = (0.25, 0.75)
 CAL_BURN = (0.9, 1.1)
 CAL_C1 = (0.6, 0.8, 1.25, 1.6)
 SLOPE_SPAN_DEG = 4.0
@@ -41,60 +45,87 @@ MAP_RPM = (1000.0, 1500.0, 2000.0, 3000.0)
 MAP_KPA = (40.0, 55.0, 75.0)
 
 
-def held_features(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
-                  ) -> tuple[np.ndarray, float]:
-    """Feature levels, and the mean PPP estimate, over the ok cycles after
-    warm-up with the loop holding ``ppp_ref``."""
+def held_cycles(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Per ok cycle after warm-up, with the loop holding ``ppp_ref``: the
+    thermal features (n x 2) and the PPP estimate (n)."""
     from pc_host.study import _engine, closed_loop_run
-    from pc_host.thermal_trim import feature_level
 
     cfg = replace(cfg, controller="scheduled", cycles=cfg.cycles if cycles is None else cycles)
     run = closed_loop_run(cfg, dist.apply(_engine(cfg)),
                           ppp_ref, key, seeds=np.random.SeedSequence([SEED, key]).spawn(2))
     win = slice(cfg.warmup, None)
     ok = run["ok"][win]
-    return (feature_level(np.asarray(run["features"])[win][ok]),
-            float(np.mean(run["est"][win][ok])))
+    return np.asarray(run["features"])[win][ok], np.asarray(run["est"])[win][ok]
+
+
+def _offset_level(point, features: np.ndarray, ppp: np.ndarray) -> np.ndarray:
+    """feature_level of the cycles' d_k, as the live observer takes it."""
+    from pc_host.thermal_trim import feature_level
+
+    return feature_level(np.array([point.offset(f, p) for f, p in zip(features, ppp,
+                                                                        strict=True)]))
 
 
 def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
               slope_cycles: int = SLOPE_CYCLES, rpm: float = 1500.0,
               map_kpa: float = 55.0) -> dict:
     """The trim point at one operating point, and its data. ``cycles`` per run
-    defaults to the trim's window: regressing on features averaged as long as
-    the live observer averages them gives the least-squares predictor *for
-    that scatter* (its gains shrink as they should; a longer average here
-    would give gains too large for the live noise)."""
+    defaults to the trim's window: regressing on levels of as many cycles as
+    the live observer averages gives the least-squares predictor *for that
+    scatter* (gains shrunk as they should be; ``TrimPoint.trim`` shrinks them
+    further while fewer cycles are in)."""
     from pc_host.study import Disturbance, StudyConfig, _deterministic, _engine
-    from pc_host.thermal_trim import TrimCalibration, TrimPoint
+    from pc_host.thermal_trim import TrimCalibration, TrimPoint, feature_level
     from plant.engine import mbt
 
     cycles = TrimCalibration.window if cycles is None else cycles
     cfg = StudyConfig(cycles=cycles, warmup=warmup, rpm=rpm, map_kpa=map_kpa)
-    nominal = mbt(_deterministic(_engine(cfg)))
-    r0 = nominal.ppp_deg
-    f0, p0 = held_features(cfg, Disturbance(), r0, 0, slope_cycles)
-    f_lo, p_lo = held_features(cfg, Disturbance(), r0 - SLOPE_SPAN_DEG, 1, slope_cycles)
-    f_hi, p_hi = held_features(cfg, Disturbance(), r0 + SLOPE_SPAN_DEG, 2, slope_cycles)
-    slope = (f_hi - f_lo) / (p_hi - p_lo)
-    rows, dy, df = [], [], []
+    r0 = mbt(_deterministic(_engine(cfg))).ppp_deg
+    f_nom, p_nom = held_cycles(cfg, Disturbance(), r0, 0, slope_cycles)
+    f_lo, p_lo = held_cycles(cfg, Disturbance(), r0 - SLOPE_SPAN_DEG, 1, slope_cycles)
+    f_hi, p_hi = held_cycles(cfg, Disturbance(), r0 + SLOPE_SPAN_DEG, 2, slope_cycles)
+    slope = (feature_level(f_hi) - feature_level(f_lo)) / (np.mean(p_hi) - np.mean(p_lo))
+    base = TrimPoint(ppp0_deg=float(np.mean(p_nom)), f0=tuple(feature_level(f_nom)),
+                     slope_per_deg=tuple(slope), gain_deg=(0.0, 0.0))
+    rows, dy, dd, engine = [], [], [], []
     for k, (w, b, c) in enumerate(itertools.product(CAL_WATER, CAL_BURN, CAL_C1)):
         dist = Disturbance(w, b, c)
         best = mbt(_deterministic(dist.apply(_engine(cfg))))
         for rep in range(repeats):
-            f, p = held_features(cfg, dist, r0, 100 + repeats * k + rep)
+            f, p = held_cycles(cfg, dist, r0, 100 + repeats * k + rep)
             dy.append(best.ppp_deg - r0)
-            df.append(f - slope * (p - p0) - f0)
+            dd.append(_offset_level(base, f, p))
+            engine.append(k)
             rows.append({"water": w, "burn_scale": b, "c1_scale": c,
-                         "mbt_ppp_deg": best.ppp_deg, "features": f.tolist(),
-                         "ppp_est_mean_deg": p})
-    dy, df = np.asarray(dy), np.asarray(df)
-    gain, *_ = np.linalg.lstsq(df, dy, rcond=None)
-    point = TrimPoint(ppp0_deg=round(p0, 4), f0=_rounded(f0), slope_per_deg=_rounded(slope),
-                      gain_deg=_rounded(gain))
+                         "mbt_ppp_deg": best.ppp_deg, "offset_level": dd[-1].tolist(),
+                         "ppp_est_mean_deg": float(np.mean(p))})
+    dy, dd, engine = np.asarray(dy), np.asarray(dd), np.asarray(engine)
+    gain, *_ = np.linalg.lstsq(dd, dy, rcond=None)
+    # scatter of b.d between repeats of one engine (noise of a ``cycles`` level)
+    # against its spread between engines (signal): r = cycles * noise / signal
+    t = dd @ gain
+    groups = [t[engine == k] for k in np.unique(engine)]
+    noise = float(np.mean([np.var(g, ddof=1) for g in groups])) if repeats > 1 else 0.0
+    signal = float(np.var([np.mean(g) for g in groups], ddof=1)) - noise / repeats
+    noise_cycles = cycles * noise / signal if signal > 0.0 else 0.0
+    loo = []
+    for k in np.unique(engine):
+        keep = engine != k
+        g_k, *_ = np.linalg.lstsq(dd[keep], dy[keep], rcond=None)
+        loo.extend(dy[~keep] - dd[~keep] @ g_k)
+    loo_sd, spread_sd = float(np.sqrt(np.mean(np.square(loo)))), float(np.std(dy))
+    if loo_sd >= spread_sd:
+        # the features do not predict an engine they were not fitted on better
+        # than no trim at all: no trim at this point
+        gain, noise_cycles = np.zeros(2), 0.0
+    point = TrimPoint(ppp0_deg=round(base.ppp0_deg, 4), f0=_rounded(base.f0),
+                      slope_per_deg=_rounded(slope), gain_deg=_rounded(gain),
+                      noise_cycles=round(noise_cycles, 1))
     return {"rpm": rpm, "map_kpa": map_kpa, "point": point, "rows": rows,
-            "residual_sd_deg": float(np.std(dy - df @ gain)), "spread_sd_deg": float(np.std(dy)),
-            "cycles": cycles, "warmup": warmup}
+            "residual_sd_deg": float(np.std(dy - t)), "loo_residual_sd_deg": loo_sd,
+            "spread_sd_deg": spread_sd, "cycles": cycles, "warmup": warmup,
+            "repeats": repeats, "engines": len(groups)}
 
 
 def _rounded(x) -> tuple[float, ...]:
@@ -119,8 +150,9 @@ def calibrate_map(rpm=MAP_RPM, map_kpa=MAP_KPA, jobs: int = 2, progress=None):
             results.append(res)
             if progress:
                 progress(f"  {len(results)}/{len(grid)} {res['rpm']:g} rpm {res['map_kpa']:g} "
-                         f"kPa: residual {res['residual_sd_deg']:.2f} of "
-                         f"{res['spread_sd_deg']:.2f} deg")
+                         f"kPa: residual {res['residual_sd_deg']:.2f} (leave one engine out "
+                         f"{res['loo_residual_sd_deg']:.2f}) of {res['spread_sd_deg']:.2f} deg, "
+                         f"noise {res['point'].noise_cycles:g} cycles")
     points = tuple(tuple(results[j * len(rpm) + i]["point"] for i in range(len(rpm)))
                    for j in range(len(map_kpa)))
     return TrimCalibration(rpm=tuple(rpm), map_kpa=tuple(map_kpa), points=points), results
@@ -138,10 +170,18 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     cal, results = calibrate_map(jobs=args.jobs,
                                  progress=lambda line: print(line, file=sys.stderr, flush=True))
-    text = json.dumps({"source": "python -m pc_host.trim_calibration (saab preset; per point "
-                                 "24 calibration engines x 3 runs of 400 cycles)",
-                       "residual_sd_deg": [[round(r["residual_sd_deg"], 3) for r in results]],
-                       "spread_sd_deg": [[round(r["spread_sd_deg"], 3) for r in results]],
+    first = results[0]
+
+    def per_point(key: str) -> list[list[float]]:
+        return [[round(results[j * len(MAP_RPM) + i][key], 3) for i in range(len(MAP_RPM))]
+                for j in range(len(MAP_KPA))]
+
+    text = json.dumps({"source": f"python -m pc_host.trim_calibration (saab preset; per point "
+                                 f"{first['engines']} calibration engines x {first['repeats']} "
+                                 f"runs of {first['cycles']} cycles after {first['warmup']})",
+                       "residual_sd_deg": per_point("residual_sd_deg"),
+                       "loo_residual_sd_deg": per_point("loo_residual_sd_deg"),
+                       "spread_sd_deg": per_point("spread_sd_deg"),
                        **cal.to_json()}, indent=1) + "\n"
     paths = ([Path(__file__).parent / "data" / "thermal_trim.json"] if args.write else []) + (
         [Path(args.out)] if args.out else [])

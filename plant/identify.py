@@ -457,6 +457,7 @@ def identification_figure(path: str, seed: int = 0) -> list[dict]:
     import matplotlib.pyplot as plt
 
     from plant.engine import EngineConfig
+    from plant.figure_io import save_figure
     from plant.heat_release import measured_plant_trace
 
     base = EngineConfig.from_preset("table3")
@@ -499,9 +500,7 @@ def identification_figure(path: str, seed: int = 0) -> list[dict]:
     b2.semilogy(k, [s.loss for s in steps], "s--", color="tab:red", ms=3, lw=0.8)
     b2.set_ylabel("loss V_N [Pa²]", color="tab:red")
     a2.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return [s.to_dict() for s in steps]
 
 

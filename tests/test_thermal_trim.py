@@ -62,13 +62,28 @@ def _feed(trim: ReferenceTrim, f, ref, n, rpm=1500.0, map_kpa=55.0):
     return out
 
 
-def test_trim_is_zero_for_the_nominal_engine_at_any_ppp():
+def test_level_is_scipys_trimmed_mean():
+    from scipy.stats import trim_mean
+
+    x = np.random.default_rng(1).normal(size=(397, 2))
+    assert feature_level(x) == pytest.approx(trim_mean(x, 0.2, axis=0), abs=1e-12)
+
+
+def test_trim_is_zero_for_the_nominal_engine_at_any_ppp_and_load():
     cal = DEFAULT
     p0, f0, s = ANCHOR.ppp0_deg, np.array(ANCHOR.f0), np.array(ANCHOR.slope_per_deg)
     assert _feed(ReferenceTrim(cal), f0, p0, cal.window) == pytest.approx(0.0, abs=1e-9)
     # 4 deg later, the features move by the PPP's own slope: still no trim
     assert _feed(ReferenceTrim(cal), f0 + 4 * s, p0 + 4, cal.window) == \
         pytest.approx(0.0, abs=1e-9)
+    # the load drifts 5 kPa (within the restart tolerance): each cycle is taken
+    # against the nominal engine at its own load, so no trim either
+    trim = ReferenceTrim(cal)
+    for k in range(cal.window):
+        m = 55.0 + 5.0 * k / cal.window
+        point = cal.at(1500.0, m)
+        out = trim.update(point.f0, point.ppp0_deg, 1500.0, m)
+    assert trim.anchor == (1500.0, 55.0) and out == pytest.approx(0.0, abs=1e-9)
 
 
 def test_less_thermal_current_means_a_later_reference_within_the_clamp():
@@ -76,9 +91,14 @@ def test_less_thermal_current_means_a_later_reference_within_the_clamp():
     f0 = np.array(ANCHOR.f0)
     trim = ReferenceTrim(cal)
     assert _feed(trim, f0 - 0.05, p0, cal.min_cycles - 1) == 0.0  # not yet
-    later = _feed(trim, f0 - 0.05, p0, 1)
-    assert later == pytest.approx(-0.05 * sum(ANCHOR.gain_deg))
-    assert later > 0.0  # more heat lost: the optimum is later (Publ. 7 Table 4)
+    first = _feed(trim, f0 - 0.05, p0, 1)
+    full = _feed(trim, f0 - 0.05, p0, cal.window)
+    assert full == pytest.approx(-0.05 * sum(ANCHOR.gain_deg))
+    assert full > 0.0  # more heat lost: the optimum is later (Publ. 7 Table 4)
+    # with 60 cycles the level scatters more: the gain is shrunk for it
+    r = ANCHOR.noise_cycles
+    assert first == pytest.approx(full * (1 + r / cal.window) / (1 + r / cal.min_cycles))
+    assert 0.0 < first <= full
     assert _feed(ReferenceTrim(cal), f0 - 5.0, p0, cal.window) == cal.max_trim_deg
     assert _feed(ReferenceTrim(cal), f0 + 5.0, p0, cal.window) == -cal.max_trim_deg
 
@@ -87,18 +107,22 @@ def test_off_the_grid_the_trim_holds_off_and_a_new_point_starts_over():
     cal = DEFAULT
     low = np.array(ANCHOR.f0) - 0.1
     trim = ReferenceTrim(cal)
-    assert _feed(trim, low, ANCHOR.ppp0_deg, cal.window) > 1.0
+    learnt = _feed(trim, low, ANCHOR.ppp0_deg, cal.window)
+    assert abs(learnt) > 0.5
+    # an unknown operating point (a lost EngineState) teaches nothing and keeps it all
+    assert trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 1500.0, math.nan) == learnt
+    assert trim.count == cal.window and not trim.off_point
+    # off the grid: held off, forgotten, counted
     assert trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 6000.0, 55.0) == 0.0
-    assert trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 1500.0, math.nan) == 0.0
-    assert trim.off_point and trim.off_point_cycles == 2 and not trim.features
+    assert trim.off_point and trim.off_point_cycles == 1 and trim.count == 0
     # back on the grid it starts over
     assert _feed(trim, low, ANCHOR.ppp0_deg, cal.min_cycles - 1) == 0.0
     assert not trim.off_point
-    # a move within the grid restarts the history, with that point's calibration
+    # a move beyond the tolerance within the grid restarts the history there
     _feed(trim, low, ANCHOR.ppp0_deg, cal.window)
-    n = len(trim.features)
-    trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, 1500.0 + cal.rpm_tol + 1.0, 55.0)
-    assert len(trim.features) == 1 < n and trim.point == cal.at(1500.0 + cal.rpm_tol + 1.0, 55.0)
+    moved = (1500.0 + cal.rpm_tol + 1.0, 55.0)
+    trim.update(ANCHOR.f0, ANCHOR.ppp0_deg, *moved)
+    assert trim.count == 1 and trim.anchor == moved and trim.trim_deg == 0.0
 
 
 def test_calibration_is_bilinear_between_its_points_and_round_trips_as_json():
@@ -114,44 +138,72 @@ def test_calibration_is_bilinear_between_its_points_and_round_trips_as_json():
         assert mid.gain_deg == pytest.approx(np.mean([a.gain_deg, b.gain_deg], axis=0))
     assert cal.at(-1e4, 1e4) == cal.points[-1][0]  # clamped
     assert TrimCalibration.from_json(cal.to_json()) == cal
-    bad = cal.to_json()
-    del bad["points"][0][0]["gain_deg"]
-    with pytest.raises(ValueError, match="thermal trim calibration: 'gain_deg'"):
-        TrimCalibration.from_json(bad)
-    bad = {**cal.to_json(), "points": [[]]}
-    with pytest.raises(ValueError, match="do not match"):
-        TrimCalibration.from_json(bad)
 
 
-def test_bad_calibration_records_are_refused():
-    with pytest.raises(ValueError, match="window"):
-        replace(DEFAULT, window=10, min_cycles=20)
-    with pytest.raises(ValueError, match="max_trim"):
-        replace(DEFAULT, max_trim_deg=0.0)
+@pytest.mark.parametrize("spoil, message", [
+    (lambda d: d["points"][0][0].pop("gain_deg"), "'gain_deg'"),
+    (lambda d: d["points"][0][0].update(gain_deg=[1.0, float("nan")]), "gain_deg must be 2 finite"),
+    (lambda d: d["points"][0][0].update(f0=[1.0]), "f0 must be 2 finite"),
+    (lambda d: d["points"][0][0].update(noise_cycles=-1.0), "noise_cycles"),
+    (lambda d: d.update(points=[[]]), "do not match"),
+    (lambda d: d.update(rpm=[], points=[]), "empty"),
+    (lambda d: d.update(rpm_tol=-5.0), "positive"),
+    (lambda d: d.update(window=10, min_cycles=20), "window"),
+    (lambda d: d.update(window=400.5), "integers"),
+    (lambda d: d.update(max_trim_deg=float("nan")), "finite"),
+])
+def test_bad_calibration_records_are_refused_with_what_is_wrong(spoil, message):
+    data = DEFAULT.to_json()
+    data["points"] = [[dict(p) for p in row] for row in data["points"]]
+    spoil(data)
+    with pytest.raises(ValueError, match=f"thermal trim.*{message}"):
+        TrimCalibration.from_json(data)
 
 
 def test_adaptive_is_mapped_until_it_has_learnt_and_keeps_one_trim_per_cylinder():
+    from pc_host.controller import SETTLE_SKIP_CYCLES
+
     a, m = get_controller("adaptive"), get_controller("mapped")
     rng = np.random.default_rng(2)
     low = tuple(np.array(ANCHOR.f0) - 0.1)  # this cylinder loses more heat
-    for n in range(DEFAULT.min_cycles - 1):
+    for n in range(SETTLE_SKIP_CYCLES + DEFAULT.min_cycles - 1):
         u = ControlInput(1, n, 16.0 + rng.normal(0, 2), True, 16.0, 0.0, 1500.0, 55.0,
                          thermal=low)
         assert a.update(u) == m.update(u)
-    for n in range(DEFAULT.min_cycles, 2 * DEFAULT.window):
+    # the first SETTLE_SKIP_CYCLES after the switch-on taught nothing
+    assert a.trims[1].count == DEFAULT.min_cycles - 1
+    for n in range(100, 100 + DEFAULT.window):
         a.update(ControlInput(1, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=low))
         a.update(ControlInput(2, n, ANCHOR.ppp0_deg, True, 16.0, 0.0, 1500.0, 55.0,
                               thermal=ANCHOR.f0))
-    assert a.trims[1].trim_deg > 1.5
-    assert abs(a.trims[2].trim_deg) < 0.2
-    # a cycle without an ok estimate, or with the ECU's loop open, teaches nothing
-    n1 = len(a.trims[1].features)
+    rows = [a.trims[1]._ring[k] for k in range(DEFAULT.window)]
+    expected = ANCHOR.trim(feature_level(np.array(rows)), DEFAULT.window, DEFAULT.window)
+    assert a.trims[1].trim_deg == pytest.approx(min(expected, DEFAULT.max_trim_deg))
+    assert a.trims[1].trim_deg > 0.5  # less thermal current: a later reference
+    assert abs(a.trims[2].trim_deg) < 1e-9
+    # not ok, loop open, or a step of the commanded reference: nothing learnt
+    n1 = a.trims[1].count
     a.update(ControlInput(1, 999, math.nan, False, 16.0, 0.0, 1500.0, 55.0, thermal=low))
     a.update(ControlInput(1, 999, 30.0, True, 16.0, 0.0, 1500.0, 55.0, thermal=low,
                           closed_loop=False))
-    assert len(a.trims[1].features) == n1
+    for n in range(SETTLE_SKIP_CYCLES):
+        a.update(ControlInput(1, 1000 + n, 14.0, True, 14.0, 0.0, 1500.0, 55.0, thermal=low))
+    assert a.trims[1].count == n1
     assert a.trim_report(1) == (a.trims[1].trim_deg, "active", n1)
-    assert a.reference_used(1) == pytest.approx(16.0 + a.trims[1].trim_deg)
+    assert a.reference_used(1) == pytest.approx(14.0 + a.trims[1].trim_deg)
+
+
+def test_a_trim_file_is_for_the_adaptive_controller_and_fits_the_dbc(tmp_path):
+    import json
+
+    from pc_host.node import HostConfig, HostNode
+
+    path = tmp_path / "wide.json"
+    path.write_text(json.dumps({**DEFAULT.to_json(), "max_trim_deg": 30.0}))
+    with pytest.raises(ValueError, match="for the adaptive controller"):
+        HostConfig(controller="mapped", trim_calibration=str(path)).validate()
+    with pytest.raises(ValueError, match="exceeds HostReference.ReferenceTrim"):
+        HostNode(HostConfig(controller="adaptive", trim_calibration=str(path)))
 
 
 def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
@@ -163,7 +215,7 @@ def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
     from pc_host.analysis import read_cycles
 
     scenario = tmp_path / "steady.toml"
-    scenario.write_text('description = "adaptive, steady"\ncycles = 120\npace = "lockstep"\n'
+    scenario.write_text('description = "adaptive, steady"\ncycles = 160\npace = "lockstep"\n'
                         'seed = 4\n[testcell]\nrpm = 1500.0\nmap_kpa = 55.0\n'
                         'ppp_ref_deg = 16.0\ncontroller = false\n'
                         '[[timeline]]\ncycle = 20\ncontroller = true\n')
@@ -174,10 +226,15 @@ def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
     used, trim = c["ppp_ref_used_deg"], c["reference_trim_deg"]
     assert np.isfinite(used).all()
     assert np.abs(used - (c["ppp_ref_deg"] + trim)).max() <= 0.05  # one LSB apart at most
-    learnt = c["cycle"] >= 20 + DEFAULT.min_cycles + 2  # open-loop cycles teach nothing
+    from pc_host.controller import SETTLE_SKIP_CYCLES
+
+    on = c["controller_on"] == 1
+    first_on = c["cycle"][on].min()
+    # open-loop cycles and the settling after the switch-on teach nothing
+    taught = on & (c["estimate_status"] == "ok") & (c["cycle"] >= first_on + SETTLE_SKIP_CYCLES)
+    learnt = c["cycle"] >= first_on + SETTLE_SKIP_CYCLES + DEFAULT.min_cycles + 1
     assert (trim[~learnt] == 0.0).all() and (trim[learnt] != 0.0).any()
     host = json.loads((out / "summary.json").read_text())["nodes"]["host"]
-    taught = (c["controller_on"] == 1) & (c["estimate_status"] == "ok")
     assert host["reference_trim"]["1"]["cycles_averaged"] == int(taught.sum()) > 80
 
 
