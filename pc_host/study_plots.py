@@ -16,7 +16,9 @@ def row_label(r: dict) -> str:
 def plot_efficiency(res: dict, out_dir) -> Path:
     """``efficiency_<controller>.png`` in ``out_dir``: per grid row, the MBT PPP
     against the loop's mean PPP, and the loss against MBT of the closed and
-    the open loop."""
+    the open loop. The loss axis is logarithmic: a loss below 0.001 % (or
+    negative, when the loop beat the fixed MBT spark on those draws) is drawn
+    at 0.001 %."""
     import matplotlib
 
     matplotlib.use("Agg")
