@@ -301,3 +301,26 @@ def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_pa
         assert ionspark.main([*argv, "--trim-calibration", str(path)]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(path) in err and what in err
+
+
+def test_the_trim_loads_nothing_heavy_on_the_hosts_answer_path():
+    """The first trim used to import scipy.stats inside the host's answer to a
+    cycle (half a second: ECU deadline misses). A fresh interpreter that runs
+    the adaptive controller through its first trims has not loaded it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from pc_host.controller import ControlInput, get_controller\n"
+        "from pc_host.thermal_trim import DEFAULT\n"
+        "f0 = DEFAULT.at(1500.0, 55.0).f0\n"
+        "a = get_controller('adaptive')\n"
+        "for n in range(200):\n"
+        "    a.update(ControlInput(1, n, 16.0, True, 16.0, 0.0, 1500.0, 55.0,\n"
+        "                          thermal=(f0[0] - 0.1, f0[1])))\n"
+        "assert a.trims[1].count >= DEFAULT.min_cycles, a.trims[1].count\n"
+        "print(sorted(m for m in sys.modules if m.startswith('scipy')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert "scipy.stats" not in out, out
