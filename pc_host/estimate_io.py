@@ -24,6 +24,7 @@ output and never shown to the estimator. Other columns are ignored.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import time
@@ -103,11 +104,21 @@ def _number(text: str, where: str, column: str) -> float:
     return value
 
 
+INT64_LIMIT = 2**63  # the arrays the columns go into are int64
+
+
 def _integer(text: str, where: str, column: str) -> int:
-    value = _number(text, where, column)
-    if value != int(value):
-        raise BufferFileError(f"{where}, column {column!r}: {text!r} is not an integer")
-    return int(value)
+    try:
+        value = int(text.strip())  # exact, however many digits
+    except ValueError:
+        number = _number(text, where, column)  # "12.0" is fine, "1.5" and "x" are not
+        if number != int(number):
+            raise BufferFileError(f"{where}, column {column!r}: {text!r} is not an integer"
+                                  ) from None
+        value = int(number)
+    if not -INT64_LIMIT < value < INT64_LIMIT:
+        raise BufferFileError(f"{where}, column {column!r}: {text!r} is out of range")
+    return value
 
 
 def _check_header(header: list[str], where: str) -> dict[str, int]:
@@ -120,7 +131,7 @@ def _check_header(header: list[str], where: str) -> dict[str, int]:
     if missing:
         raise BufferFileError(f"{where}: missing column(s) {', '.join(map(repr, missing))} "
                               f"(need {', '.join(REQUIRED)}, i0..i{N_SAMPLES - 1})")
-    samples = [c for c in index if c[:1] == "i" and c[1:].isdigit()]
+    samples = [c for c in index if c[:1] == "i" and c[1:].isascii() and c[1:].isdigit()]
     absent = [c for c in SAMPLE_COLUMNS if c not in index]
     extra = sorted(set(samples) - set(SAMPLE_COLUMNS), key=lambda c: int(c[1:]))
     if absent or extra:
@@ -133,7 +144,14 @@ def _check_header(header: list[str], where: str) -> dict[str, int]:
 def read_buffers(path: str | Path) -> Buffers:
     """Read and check a whole buffer file (see the module docstring)."""
     name = str(path)
-    with open(path, newline="", encoding="utf-8-sig") as f:
+    raw = Path(path).read_bytes()
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise BufferFileError(f"{name} line {line}: not UTF-8 text ({exc.reason} at byte "
+                              f"{exc.start})") from None
+    with io.StringIO(text, newline="") as f:
         reader = csv.reader(f)
         try:
             header = [c.strip() for c in next(r for r in reader if any(f.strip() for f in r))]
@@ -246,6 +264,8 @@ def atomic_open(path: str | Path) -> Iterator[IO[str]]:
     """Open ``path`` for writing text through a temporary file in the same
     directory, renamed over ``path`` only when the block ends without error."""
     path = Path(path)
+    if not path.parent.is_dir():  # say so about the file asked for, not the temporary one
+        raise FileNotFoundError(f"{path}: no such directory {str(path.parent)!r}")
     tmp = path.with_name(f".{path.name}.{os.getpid()}.partial")
     try:
         with open(tmp, "w", newline="") as f:

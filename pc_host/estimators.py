@@ -157,7 +157,8 @@ class Cycle:
 
 @njit(cache=True)
 def _prepare_row(theta, y, sa, rpm, extra, d, counts):
-    """(i0, noise sd, charge) of one cycle, i0 = -1 for non-finite input: the
+    """(i0, noise sd, charge) of one cycle, i0 = -1 for non-finite input or
+    sums that overflow: the
     first theta >= theta_end + extra (Publ. 2 eq. 1, as ``np.searchsorted``),
     ``kb.noise_sd`` from there and ``np.sum(y[i0:]) * step``, the same bits.
     ``theta`` is finite; ``d`` (three times its length) and ``counts``
@@ -173,7 +174,12 @@ def _prepare_row(theta, y, sa, rpm, extra, d, counts):
     step = (theta[n - 1] - theta[0]) / (n - 1)
     start = -sa + RINGING_DEG_AT_REF * rpm / RINGING_REF_RPM + extra
     i0 = np.searchsorted(theta, start)
-    return i0, kb._noise_sd(y, i0, d, counts), kb.sum_from(y, i0) * step
+    sd, charge = kb._noise_sd(y, i0, d, counts), kb.sum_from(y, i0) * step
+    if not (abs(sd) < np.inf and abs(charge) < np.inf):
+        # finite samples whose sums overflow: a charge of inf or NaN would
+        # poison the misfire median of every cycle after it
+        return -1, np.nan, np.nan
+    return i0, sd, charge
 
 
 @njit(cache=True)
@@ -419,7 +425,10 @@ class Estimator(ABC):
         batch (:meth:`_prepare_rows`) and the fired rows estimated by
         :meth:`_estimate_rows`; a method may do it all in :meth:`_batch`."""
         theta = np.ascontiguousarray(theta_deg, dtype=float)
-        ion = np.ascontiguousarray(np.atleast_2d(np.asarray(ion_ua, dtype=float)))
+        ion = np.asarray(ion_ua, dtype=float)
+        if ion.size == 0:  # no cycles (``[]`` too, which atleast_2d would make one)
+            ion = ion.reshape(0, theta.size)
+        ion = np.ascontiguousarray(np.atleast_2d(ion))
         rows = ion.shape[0]
         if (theta.ndim != 1 or ion.ndim != 2 or ion.shape[1] != theta.size or theta.size < 8
                 or not np.isfinite(theta).all()):

@@ -172,6 +172,10 @@ CASES = {
     "empty file": (lambda ls: [], ["empty file"]),
     "duplicate column": (lambda ls: [ls[0].replace("map_kpa", "rpm")] + ls[1:],
                          ["line 1", "'rpm'", "twice"]),
+    "cycle past int64": (lambda ls: _edit(ls, 3, "cycle", "9223372036854775808"),
+                         ["row 2 (line 3)", "'cycle'", "out of range"]),
+    "cycle 1e300": (lambda ls: _edit(ls, 3, "cycle", "1e300"),
+                    ["row 2 (line 3)", "'cycle'", "out of range"]),
 }
 
 
@@ -271,3 +275,25 @@ def test_unknown_truth_is_carried_and_not_counted(example, tmp_path, capsys):
     assert out["estimates"][0]["ppp_true_deg"] is None
     assert out["figures"]["all"]["cycles"] == 180 - 58
     assert out["figures"]["all"]["bias_deg"] is not None
+
+
+def test_odd_text_is_one_line_too(example, tmp_path, capsys):
+    """A column that only looks like a sample (i², not ASCII digits) is an
+    extra column; bytes that are not UTF-8 are a one-line error naming the line."""
+    lines = _lines(example)[:6]
+    odd = tmp_path / "odd.csv"
+    odd.write_text("\n".join([lines[0] + ",i\u00b2"] + [x + ",7" for x in lines[1:]]) + "\n")
+    assert ionspark.main(["estimate", "--input", str(odd), "--json"]) == 0
+    capsys.readouterr()
+    raw = tmp_path / "latin1.csv"
+    raw.write_bytes(("\n".join(lines[:3]) + "\n").encode() + b"1,\xff\xfe\n")
+    assert ionspark.main(["estimate", "--input", str(raw), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "line 4" in err and "UTF-8" in err, err
+
+
+def test_an_output_in_a_missing_directory_is_named_as_asked(example, tmp_path, capsys):
+    target = tmp_path / "nodir" / "est.csv"
+    assert ionspark.main(["estimate", "--input", str(example), "--output", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert str(target) in err and "partial" not in err, err

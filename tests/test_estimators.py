@@ -534,3 +534,27 @@ def test_pressure_ppp_parabola_is_numpys_least_squares_fit():
             y = rng.normal(size=n) * 1e5
             want = np.polyfit(x, y, 2)[:2]
             assert np.allclose(_parabola(x.tolist(), y.tolist()), want, rtol=1e-8, atol=1e-6)
+
+
+def test_a_row_whose_sums_overflow_fails_and_leaves_the_history_alone():
+    """Finite samples (±1.7e308 alternating) whose charge sum overflows to NaN:
+    the cycle is 'failed' on both paths, its charge stays out of the misfire
+    median, and the rows after it get the same estimates either way."""
+    bump = lambda a: a * np.exp(-0.5 * ((TH - 20.0) / 8.0) ** 2)  # noqa: E731
+    alt = np.where(np.arange(TH.size) % 2, 1.7e308, -1.7e308)
+    rows = np.array([bump(19), bump(238), bump(22), bump(37), alt, bump(8), bump(311),
+                     bump(2.2)])
+    sa, rpm = np.full(len(rows), 20.0), np.full(len(rows), 1500.0)
+    for name in ("kullback", "kullback-raw"):
+        one, batch = get_estimator(name), get_estimator(name)
+        want = [one.estimate(TH, r, 20.0, 1500.0) for r in rows]
+        got = list(batch.estimate_batch(TH, rows, sa, rpm))
+        assert want[4].status == "failed", name
+        assert all(_same(a, b) for a, b in zip(want, got, strict=True)), name
+        assert list(batch._charges) == list(one._charges) and np.isfinite(one._charges).all()
+
+
+def test_an_empty_batch_is_empty():
+    est = get_estimator("kullback")
+    assert len(est.estimate_batch(TH, [], [], [])) == 0
+    assert len(est.estimate_batch(TH, np.empty((0, TH.size)), [], [])) == 0
