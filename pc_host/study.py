@@ -27,8 +27,10 @@ deg, "close to MBT"). The optimum is then exact for every disturbance the
 loop sees in the PPP (humidity, burn rate). At another ``--rpm`` the same
 reference is commanded: the ``mapped`` controller moves it over speed and
 load (:mod:`pc_host.reference_map`), the others hold it. A heat-transfer
-change moves the optimal PPP itself (Publ. 7 Table 4: C1 moves it 18 deg),
-which no PPP loop can follow.
+change moves the optimal PPP itself (Publ. 7 Table 4), which no loop on a
+fixed PPP reference follows; the ``adaptive`` controller trims its reference
+by the heat loss it reads from the thermal ion current
+(:mod:`pc_host.thermal_trim`).
 
 ``--ppp-ref calibrated`` picks the reference the way the thesis picks its
 14 deg (Publ. 7 Sec. 6.5, Fig. 30: the best trade-off over the disturbances
