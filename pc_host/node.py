@@ -26,7 +26,7 @@ from dbc import BufferAssembler, extend_cycle
 from dbc.runtime import NodeBase, acceptance_filters
 from pc_host.controller import CONTROLLERS, ControlInput, get_controller
 from pc_host.estimators import get_estimator
-from pc_host.thermal_trim import check_buffer_angles, thermal_features
+from pc_host.thermal_trim import ThermalWindows
 from pc_host.thermal_trim import load as load_trim_calibration
 from pc_host.truth import ppp_from_pressure
 
@@ -93,7 +93,11 @@ class HostNode(NodeBase):
         options = ({"calibration": load_trim_calibration(config.trim_calibration)}
                    if config.trim_calibration else {})
         self.controller = get_controller(config.controller, config.gain, **options)
-        self._report_limits = self._check_reference_report(classic)
+        self._report_limits = self._check_reference_report()
+        # the feature windows on the DBC's ion buffer angles (checked here, once)
+        self._thermal = (ThermalWindows.on(self.rx.contract.buffer("ion", classic=classic)
+                                           .angles())
+                         if self.controller.uses_thermal_features else None)
         self.ppp_ref = config.ppp_ref_deg
         self.feedback = config.feedback
         self.pending_ref: list[tuple[int, float, str]] = []
@@ -178,8 +182,7 @@ class HostNode(NodeBase):
             "estimate_minus_pressure_ppp_mean_deg": float(np.mean(err)),
             "estimate_minus_pressure_ppp_rms_deg": float(np.sqrt(np.mean(err**2))),
             "faults": self.faults.as_dict(),
-            **({"reference_trim": self.controller.summary()}
-               if self.controller.summary() else {}),
+            **({"reference_trim": learnt} if (learnt := self.controller.summary()) else {}),
         }
 
     # ------------------------------------------------------------ internals
@@ -258,8 +261,8 @@ class HostNode(NodeBase):
         applied = float(cyc.spark["Correction"]) if cyc.spark is not None else 0.0
         ok = status == "ok" and math.isfinite(ppp)
         thermal = None
-        if ok and cyc.ion is not None and self.controller.uses_thermal_features:
-            thermal = thermal_features(cyc.angles, cyc.ion)  # angles checked at start
+        if ok and cyc.ion is not None and self._thermal is not None:
+            thermal = self._thermal.features(cyc.ion)
         correction = self.controller.update(ControlInput(
             cyc.cylinder, cyc.cycle, ppp, ok, self.ppp_ref, applied,
             rpm=cyc.rpm if cyc.rpm is not None else math.nan,
@@ -275,11 +278,10 @@ class HostNode(NodeBase):
         self.latency_ms.append((self.perf() - t_rx) * 1e3)
         return [msg, *self._reference_report(cyc)]
 
-    def _check_reference_report(self, classic: bool) -> dict[str, tuple[float, float]]:
+    def _check_reference_report(self) -> dict[str, tuple[float, float]]:
         """The DBC's ranges of HostReference's values (what is sent is clamped
         to them: it is a report, not a command), after checking that the
-        controller's trim fits in its signal and that the ion buffers cover
-        the thermal-feature windows."""
+        controller's trim fits in its signal."""
         msg = self.rx.contract.message("HostReference")
         limits = {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals
                   if s.name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
@@ -287,8 +289,6 @@ class HostNode(NodeBase):
         if cal is not None and cal.max_trim_deg > limits["ReferenceTrim"][1]:
             raise ValueError(f"host: thermal trim max_trim_deg {cal.max_trim_deg:g} exceeds "
                              f"HostReference.ReferenceTrim's {limits['ReferenceTrim'][1]:g}")
-        if self.controller.uses_thermal_features:
-            check_buffer_angles(self.rx.contract.buffer("ion", classic=classic).angles())
         return limits
 
     def _reference_report(self, cyc: _Cycle) -> list:

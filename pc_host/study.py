@@ -173,12 +173,12 @@ def _seeds(cfg: StudyConfig, row: int) -> list[np.random.SeedSequence]:
 def closed_loop_run(cfg: StudyConfig, engine, ppp_ref: float, row: int,
                     seeds: list[np.random.SeedSequence] | None = None) -> dict:
     """Per-cycle spark, work, PPP, estimate and thermal ion features
-    (:func:`pc_host.thermal_trim.thermal_features` of the buffer the host
+    (:class:`pc_host.thermal_trim.ThermalWindows` on the buffer the host
     gets) of the closed loop on ``engine``; ``seeds`` (burn, ion) replace
     grid row ``row``'s."""
-    from pc_host.thermal_trim import thermal_features
+    from pc_host.thermal_trim import ThermalWindows
     from plant.engine import run_cycle
-    from plant.measurement import measure_cycle
+    from plant.measurement import DAQ_THETA_DEG, measure_cycle
 
     burn_seed, ion_seed = _seeds(cfg, row) if seeds is None else seeds
     burn_rng, ion_rng = np.random.default_rng(burn_seed), np.random.default_rng(ion_seed)
@@ -186,13 +186,14 @@ def closed_loop_run(cfg: StudyConfig, engine, ppp_ref: float, row: int,
     env = engine.environment
     map_seen = cfg.map_kpa * (1.0 + env.water_map_rise * env.water)  # as the plant reports
     out = {"sa": [], "work": [], "ppp": [], "est": [], "ok": [], "features": []}
+    windows = ThermalWindows.on(DAQ_THETA_DEG)
 
     def simulate(sa: float) -> np.ndarray:
         c = run_cycle(engine, sa, burn_rng)
         out["work"].append(c.result.work_j)
         out["ppp"].append(c.result.ppp_deg)
         m = measure_cycle(c, ion_rng)
-        out["features"].append(thermal_features(m.theta_deg, m.ion_adc_ua))
+        out["features"].append(windows.features(m.ion_adc_ua))
         return m.ion_counts
 
     for k in range(cfg.warmup + cfg.cycles):

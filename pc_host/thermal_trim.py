@@ -55,34 +55,47 @@ def feature_level(samples: np.ndarray) -> np.ndarray:
     return np.sort(a, axis=0)[cut:n - cut].mean(axis=0)
 
 
-def check_buffer_angles(theta_deg: np.ndarray) -> None:
-    """ValueError unless a buffer on these angles covers both feature windows."""
-    theta = np.asarray(theta_deg, dtype=float)
-    if not (theta.size >= 2 and theta[0] <= PEAK_WINDOW_DEG[0]
-            and theta[-1] >= PEAK_WINDOW_DEG[1] and theta[-1] > LATE_FROM_DEG):
-        raise ValueError(f"ion buffer {theta[0]:g}..{theta[-1]:g} deg does not cover "
-                         f"the post-flame windows ({PEAK_WINDOW_DEG[0]:g}..{PEAK_WINDOW_DEG[1]:g}"
-                         f" and after {LATE_FROM_DEG:g} deg ATDC)")
+@dataclass(frozen=True)
+class ThermalWindows:
+    """Where the features are read on one buffer's sample angles: found (and
+    the angles checked) once per buffer layout, not once per cycle."""
+
+    peak: slice  # samples in PEAK_WINDOW_DEG
+    late: int  # first sample after LATE_FROM_DEG
+    step_deg: float  # sample spacing
+    size: int  # samples per buffer
+
+    @classmethod
+    def on(cls, theta_deg: np.ndarray) -> ThermalWindows:
+        """ValueError unless a buffer on these angles covers both windows."""
+        theta = np.asarray(theta_deg, dtype=float)
+        if not (theta.size >= 2 and theta[0] <= PEAK_WINDOW_DEG[0]
+                and theta[-1] >= PEAK_WINDOW_DEG[1] and theta[-1] > LATE_FROM_DEG):
+            raise ValueError(f"ion buffer {theta[0]:g}..{theta[-1]:g} deg does not cover the "
+                             f"post-flame windows ({PEAK_WINDOW_DEG[0]:g}.."
+                             f"{PEAK_WINDOW_DEG[1]:g} and after {LATE_FROM_DEG:g} deg ATDC)")
+        lo = int(np.searchsorted(theta, PEAK_WINDOW_DEG[0]))
+        hi = int(np.searchsorted(theta, PEAK_WINDOW_DEG[1], side="right"))
+        return cls(slice(lo, hi), int(np.searchsorted(theta, LATE_FROM_DEG, side="right")),
+                   float((theta[-1] - theta[0]) / (theta.size - 1)), int(theta.size))
+
+    def features(self, ion_ua: np.ndarray) -> tuple[float, float]:
+        """(ln peak uA, ln late charge uA*deg) of one cycle's post-flame current.
+
+        Peak: the largest sample in :data:`PEAK_WINDOW_DEG`; late charge: the
+        sum of the positive current after :data:`LATE_FROM_DEG` times the
+        sample spacing. Both floored at :data:`FLOOR_UA` before the log."""
+        ion = np.asarray(ion_ua, dtype=float)
+        if ion.shape != (self.size,):
+            raise ValueError(f"ion buffer: {ion.size} samples on {self.size} angles")
+        peak = float(np.max(ion[self.peak]))
+        charge = float(np.sum(np.maximum(ion[self.late:], 0.0))) * self.step_deg
+        return math.log(max(peak, FLOOR_UA)), math.log(max(charge, FLOOR_UA))
 
 
 def thermal_features(theta_deg: np.ndarray, ion_ua: np.ndarray) -> tuple[float, float]:
-    """(ln peak uA, ln late charge uA*deg) of one cycle's post-flame current.
-
-    Peak: the largest sample in :data:`PEAK_WINDOW_DEG`; late charge: the sum
-    of the positive current after :data:`LATE_FROM_DEG` times the sample
-    spacing. Both floored at :data:`FLOOR_UA` before the log."""
-    theta = np.asarray(theta_deg, dtype=float)
-    ion = np.asarray(ion_ua, dtype=float)
-    check_buffer_angles(theta)
-    if ion.shape != theta.shape:
-        raise ValueError(f"ion buffer: {ion.size} samples on {theta.size} angles")
-    lo = np.searchsorted(theta, PEAK_WINDOW_DEG[0])
-    hi = np.searchsorted(theta, PEAK_WINDOW_DEG[1], side="right")
-    late = np.searchsorted(theta, LATE_FROM_DEG, side="right")
-    step = (theta[-1] - theta[0]) / (theta.size - 1)
-    peak = float(np.max(ion[lo:hi]))
-    charge = float(np.sum(np.maximum(ion[late:], 0.0))) * step
-    return math.log(max(peak, FLOOR_UA)), math.log(max(charge, FLOOR_UA))
+    """:meth:`ThermalWindows.features` of one cycle on its own angles."""
+    return ThermalWindows.on(theta_deg).features(ion_ua)
 
 
 def _finite_pair(name: str, value) -> tuple[float, ...]:
@@ -111,10 +124,12 @@ class TrimPoint:
                 raise ValueError(f"{name} must be finite (noise_cycles >= 0), got {value!r}")
             object.__setattr__(self, name, value)
 
-    def offset(self, features, ppp_est_deg: float) -> np.ndarray:
-        """d_k: the cycle's features against the nominal engine's at its PPP."""
+    def offset(self, features, ppp_est_deg) -> np.ndarray:
+        """d_k: a cycle's features (or n cycles', n x 2 with n PPPs) against
+        the nominal engine's at its PPP."""
+        dp = np.asarray(ppp_est_deg, dtype=float)[..., None] - self.ppp0_deg
         return (np.asarray(features, dtype=float) - np.asarray(self.f0)
-                - np.asarray(self.slope_per_deg) * (ppp_est_deg - self.ppp0_deg))
+                - np.asarray(self.slope_per_deg) * dp)
 
     def trim(self, level: np.ndarray, n: int, window: int) -> float:
         """b . level, shrunk for averaging n cycles instead of ``window``: the
@@ -232,7 +247,7 @@ class ReferenceTrim:
     off_point: bool = False  # the last cycle with a known operating point was off the grid
     anchor: tuple[float, float] | None = None  # operating point the history began at
     count: int = 0  # learning cycles in the window
-    _ring: np.ndarray = field(default_factory=lambda: np.empty((0, N_FEATURES)))
+    _ring: np.ndarray = field(init=False)  # the window's offsets, oldest overwritten
     _head: int = 0
     _points: dict = field(default_factory=dict)
 

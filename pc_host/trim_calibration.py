@@ -59,14 +59,6 @@ def held_cycles(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
     return np.asarray(run["features"])[win][ok], np.asarray(run["est"])[win][ok]
 
 
-def _offset_level(point, features: np.ndarray, ppp: np.ndarray) -> np.ndarray:
-    """feature_level of the cycles' d_k, as the live observer takes it."""
-    from pc_host.thermal_trim import feature_level
-
-    return feature_level(np.array([point.offset(f, p) for f, p in zip(features, ppp,
-                                                                        strict=True)]))
-
-
 def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
               slope_cycles: int = SLOPE_CYCLES, rpm: float = 1500.0,
               map_kpa: float = 55.0) -> dict:
@@ -95,7 +87,7 @@ def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
         for rep in range(repeats):
             f, p = held_cycles(cfg, dist, r0, 100 + repeats * k + rep)
             dy.append(best.ppp_deg - r0)
-            dd.append(_offset_level(base, f, p))
+            dd.append(feature_level(base.offset(f, p)))  # as the live observer takes it
             engine.append(k)
             rows.append({"water": w, "burn_scale": b, "c1_scale": c,
                          "mbt_ppp_deg": best.ppp_deg, "offset_level": dd[-1].tolist(),
