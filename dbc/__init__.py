@@ -40,6 +40,8 @@ from .buffers import (
     BufferAssembler,
     counts_to_physical,
     extend_cycle,
+    extend_from_cycle,
+    extend_next_cycle,
     physical_to_counts,
     segment_buffer,
 )
@@ -69,6 +71,8 @@ __all__ = [
     "crc8_sae_j1850",
     "e2e_crc",
     "extend_cycle",
+    "extend_from_cycle",
+    "extend_next_cycle",
     "fd_frame_bits",
     "load_contract",
     "load_database",

@@ -36,13 +36,38 @@ def physical_to_counts(kind: str, values: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(raw, nan=0.0), 0, max_count).astype(np.uint16)
 
 
-def extend_cycle(raw: int, reference: int, bits: int) -> int:
-    """The cycle number congruent to ``raw`` modulo ``2**bits`` closest to ``reference``."""
+#: Cycles of slack for the test cell's cycle fields (``FromCycle``, ``NextStepCycle``),
+#: which the bus carries modulo 2**16 like every cycle. A FromCycle is at most the test
+#: cell's lead (2 cycles) ahead of the engine, but may be any age: a repeat of the present
+#: state carries the cycle that state began at. A next step may be any distance ahead, but
+#: is at most a few cycles behind (a test cell running late). Reading each within a window
+#: that reaches this far in the unexpected direction keeps them right over any run length.
+COMMAND_CYCLE_SLACK = 1024
+
+
+def extend_cycle(raw: int, reference: int, bits: int, ahead: int | None = None) -> int:
+    """The cycle number congruent to ``raw`` modulo ``2**bits`` in the window of
+    ``2**bits`` cycles that ends ``ahead`` cycles after ``reference`` (default: the
+    one closest to ``reference``)."""
     modulo = 1 << bits
+    if ahead is None:
+        ahead = modulo // 2 - 1
     delta = (raw - reference) % modulo
-    if delta >= modulo // 2:
+    if delta > ahead:
         delta -= modulo
     return reference + delta
+
+
+def extend_from_cycle(raw: int, reference: int, bits: int) -> int:
+    """A command's FromCycle near the receiver's latest engine cycle ``reference``:
+    up to :data:`COMMAND_CYCLE_SLACK` ahead of it, else in the past."""
+    return extend_cycle(raw, reference, bits, ahead=COMMAND_CYCLE_SLACK)
+
+
+def extend_next_cycle(raw: int, reference: int, bits: int) -> int:
+    """An announced next step (``NextStepCycle``): up to :data:`COMMAND_CYCLE_SLACK`
+    behind ``reference``, else ahead of it."""
+    return extend_cycle(raw, reference, bits, ahead=(1 << bits) - 1 - COMMAND_CYCLE_SLACK)
 
 
 def segment_buffer(

@@ -33,6 +33,9 @@ DBC_PATH = Path(__file__).with_name("ionspark.dbc")
 #: Signal names the contract relies on (names, never positions).
 CYLINDER = "Cylinder"
 CYCLE_SIGNALS = ("Cycle", "CycleLow")
+#: Cycle numbers of the test cell's commands: on the bus modulo their field, like the cycle
+#: counter, but not the cycle of the frame itself.
+COMMAND_CYCLE_SIGNALS = ("FromCycle", "NextStepCycle")
 CRC = "Crc"
 COUNTER = "AliveCounter"
 BUFFER_KINDS = ("ion", "pressure")

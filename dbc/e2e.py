@@ -35,7 +35,15 @@ import numpy as np
 from cantools.database.can import Message
 from cantools.database.namedsignalvalue import NamedSignalValue
 
-from .contract import COUNTER, CRC, CYLINDER, E2ESpec, load_contract
+from .contract import (
+    COMMAND_CYCLE_SIGNALS,
+    COUNTER,
+    CRC,
+    CYCLE_SIGNALS,
+    CYLINDER,
+    E2ESpec,
+    load_contract,
+)
 from .faults import FaultCounters
 from .scalar_codec import ScalarCodec
 
@@ -104,6 +112,7 @@ class _Layout:
     names: dict[str, frozenset[str]]  # the choice names each enumerated signal accepts
     cycle: str | None
     cycle_bits: int
+    wrap: tuple[tuple[str, int], ...]  # cycle-numbered signals and their width, bits
     brs: bool
     codec: ScalarCodec | None  # None: multiplexed (a buffer), cantools decodes it
 
@@ -135,6 +144,8 @@ def _layout(classic: bool | None, name: str) -> _Layout:
         names={k: frozenset(v.values()) for k, v in choices.items()},
         cycle=None if cyc is None else cyc.name,
         cycle_bits=0 if cyc is None else cyc.length,
+        wrap=tuple((s.name, s.length) for s in m.signals
+                   if s.name in CYCLE_SIGNALS + COMMAND_CYCLE_SIGNALS),
         brs=m.is_fd and str(contract.attribute(m, "CANFD_BRS")) == "1",
         codec=ScalarCodec.for_message(m),
     )
@@ -175,7 +186,8 @@ class Encoder:
 
     Signals with a ``GenSigStartValue`` in the DBC may be left out (flags,
     water level, a heartbeat's NodeId...); all others are required. Cycle
-    signals are taken modulo their range, so pass the unbounded cycle number.
+    signals (the frame's cycle, a command's FromCycle and NextStepCycle) are taken
+    modulo their range, so pass the unbounded cycle number.
     Pass ``AliveCounter`` yourself only to inject faults; the encoder then
     continues from it.
     """
@@ -189,8 +201,9 @@ class Encoder:
         spec = lay.spec
         values = dict(lay.defaults)
         values.update(signals)
-        if lay.cycle is not None and lay.cycle in values:
-            values[lay.cycle] = int(values[lay.cycle]) % (1 << lay.cycle_bits)
+        for sig, bits in lay.wrap:
+            if sig in values:
+                values[sig] = int(values[sig]) % (1 << bits)
         if spec is not None:
             key = (name, values.get(CYLINDER))
             if COUNTER in signals:

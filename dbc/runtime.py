@@ -19,6 +19,7 @@ from typing import Protocol
 import can
 from can.interfaces.virtual import VirtualBus, channels_lock
 
+from dbc.buffers import extend_from_cycle
 from dbc.e2e import Checker, Encoder
 from dbc.faults import FaultCounters
 
@@ -209,6 +210,12 @@ class NodeBase:
                              self.heartbeat.next_due if self.heartbeat else None)
                  if t is not None]
         return min(times) if times else None
+
+    def from_cycle(self, message: str, raw: int, engine_cycle: int) -> int:
+        """A test-cell frame's FromCycle (``raw``, modulo its field) as a full cycle
+        number, given the latest engine cycle this node has seen."""
+        bits = self.rx.contract.message(message).get_signal_by_name("FromCycle").length
+        return extend_from_cycle(raw, engine_cycle, bits)
 
     def start_heartbeat(self, now: float, state: str = "running") -> can.Message:
         self.heartbeat = Heartbeat(self.dbc_node, self.enc, self.heartbeat_period_s, now)

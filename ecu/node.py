@@ -49,6 +49,7 @@ class EcuNode(NodeBase):
         self.fallbacks = 0
         self.corrections = 0
         self.in_fallback: dict[int, bool] = {}
+        self.engine_cycle = 0  # the latest cycle of any EngineState, extended
         self._cycle_bits = self.rx.contract.cycle_signal(
             self.rx.contract.message("HostCorrection")).length
 
@@ -72,6 +73,7 @@ class EcuNode(NodeBase):
             req = _Request(int(s["Cylinder"]), int(s["Cycle"]), float(s["EngineSpeed"]),
                            float(s["ManifoldPressure"]))
             req.cycle = self._full_cycle(req.cylinder, req.cycle)
+            self.engine_cycle = max(self.engine_cycle, req.cycle)
             if self._must_wait(req):
                 self.waiting[req.cylinder] = req
                 self.timers.set(req.cylinder, now + self.cfg.lockstep_timeout_s)
@@ -89,7 +91,8 @@ class EcuNode(NodeBase):
                 self.timers.cancel(cyl)
                 return [self._fire(req)]
         elif rx.name == "TestCellCommand":
-            self.pending_switch.append((int(s["FromCycle"]), bool(s["ClosedLoopEnable"])))
+            from_cycle = self.from_cycle(rx.name, int(s["FromCycle"]), self.engine_cycle)
+            self.pending_switch.append((from_cycle, bool(s["ClosedLoopEnable"])))
         return []
 
     def summary(self) -> dict:

@@ -163,7 +163,9 @@ class HostNode(NodeBase):
             cyc.extra["map_kpa"] = float(s["ManifoldPressure"])
         elif rx.name == "TestCellCommand":
             source = "pressure" if str(s["FeedbackSource"]) == "pressure" else "ion"
-            self.pending_ref.append((int(s["FromCycle"]), float(s["PppReference"]), source))
+            from_cycle = self.from_cycle(rx.name, int(s["FromCycle"]),
+                                         max(self.last_cycle.values(), default=0))
+            self.pending_ref.append((from_cycle, float(s["PppReference"]), source))
         return []
 
     def can_filters(self) -> list[dict]:

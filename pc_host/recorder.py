@@ -91,7 +91,11 @@ class RecorderNode(NodeBase):
             self.timers.set("drain", now + self.drain_s)  # let the last answers arrive
             return []
         if name == "TestCellCommand":
-            self.commands.append((int(s["FromCycle"]), s))
+            command = (self.from_cycle(name, int(s["FromCycle"]),
+                                       max(self._last.values(), default=0)), s)
+            # the cyclic repeats of the present state add nothing (and would pile up)
+            if not self.commands or _differs(self.commands[-1], command):
+                self.commands.append(command)
             return []
         if "Cylinder" not in s or "Cycle" not in s:
             return []
@@ -127,18 +131,21 @@ class RecorderNode(NodeBase):
         self._last[cylinder] = max(cycle, self._last.get(cylinder, cycle))
         return self.rows.setdefault((cylinder, cycle), {"cycle": cycle, "cylinder": cylinder})
 
-    def _reference(self, cycle: int) -> tuple[float, int]:
+    @staticmethod
+    def _reference(cycle: int, commands: list[tuple[int, dict]]) -> tuple[float, int]:
+        """The commanded reference and switch at ``cycle`` (``commands`` by FromCycle)."""
         ref, on = math.nan, 0
-        for from_cycle, s in sorted(self.commands, key=lambda c: c[0]):
+        for from_cycle, s in commands:
             if from_cycle <= cycle:
                 ref, on = s["PppReference"], int(s["ClosedLoopEnable"])
         return ref, on
 
     def table(self) -> list[dict]:
         rows = []
+        commands = sorted(self.commands, key=lambda c: c[0])
         for key in sorted(self.rows, key=lambda k: (k[1], k[0])):
             row = dict(self.rows[key])
-            row.setdefault("ppp_ref_deg", self._reference(row["cycle"])[0])
+            row.setdefault("ppp_ref_deg", self._reference(row["cycle"], commands)[0])
             rows.append(row)
         return rows
 
@@ -164,6 +171,13 @@ class RecorderNode(NodeBase):
     def summary(self) -> dict:
         return {"node": self.name, "frames": self.frames, "rows": len(self.rows),
                 "incomplete_rows": self.incomplete_rows(), "faults": self.faults.as_dict()}
+
+
+def _differs(a: tuple[int, dict], b: tuple[int, dict]) -> bool:
+    """Two logged commands differ in their cycle or in what they command (not in the
+    E2E counter and CRC that every repeat changes)."""
+    return a[0] != b[0] or any(a[1][k] != b[1][k] for k in a[1] if k not in ("Crc",
+                                                                             "AliveCounter"))
 
 
 def _fmt(v):

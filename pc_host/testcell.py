@@ -6,12 +6,19 @@ receivers apply it exactly at that cycle whatever the pacing, so a lockstep
 run repeats and a real-time run lands the change on the same cycle. The
 present state is also repeated at the DBC's cycle time, as a real test-cell
 supervisor does, so a node that starts late still gets it.
+
+After each change and each repeat the test cell says which cycle its next change
+takes effect from (``TestCellSchedule``). A lockstep plant holds that cycle until
+the change has arrived: nothing else in lockstep waits for the test cell, and a
+test cell stalled for more than ``lead_cycles`` (a loaded machine) would otherwise
+land the change a cycle late and the run would not repeat.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+from dbc import extend_cycle
 from dbc.runtime import NodeBase
 
 
@@ -64,6 +71,9 @@ class TestCellNode(NodeBase):
         self.command_from = 0  # FromCycle of the latest command / operating point sent
         self.operating_from = 0
         self.sent_steps = 0
+        self._cycle_bits = self.enc.contract.message(
+            "TestCellSchedule").get_signal_by_name("NextStepCycle").length
+        self.engine_cycle = 0  # the latest engine cycle seen (EngineState), extended
 
     def start(self, now: float):
         # Steps at cycle 0 are part of the initial state.
@@ -72,20 +82,22 @@ class TestCellNode(NodeBase):
         self.timers.set("repeat", now + self.period_s)
         # Commands first, heartbeat last: a peer that waits for the heartbeat
         # has then already seen the initial commands.
-        return [*self._frames(), self.start_heartbeat(now)]
+        return [*self._frames(), self._schedule(), self.start_heartbeat(now)]
 
     def on_timer(self, now: float):
         out = []
         if self.timers.pop_due(now):  # the periodic repeat of the present state
             self.timers.set("repeat", now + self.period_s)
-            out += self._frames()
+            out += [*self._frames(), self._schedule()]
         return out + self.heartbeat_due(now)
 
     def on_frame(self, msg, now: float):
         rx = self.rx.check(msg)
         if rx is None or not rx.ok or rx.name != "EngineState":
             return []
-        cycle = int(rx.signals["Cycle"])
+        # frames carry the cycle modulo 2**16; the timeline counts on past that
+        cycle = extend_cycle(int(rx.signals["Cycle"]), self.engine_cycle, self._cycle_bits)
+        self.engine_cycle = max(self.engine_cycle, cycle)
         out = []
         while self.timeline and self.timeline[0].cycle - self.lead <= cycle:
             step = self.timeline.pop(0)
@@ -98,11 +110,19 @@ class TestCellNode(NodeBase):
                 self.operating_from = step.cycle
             self.sent_steps += 1
             out += self._frames(changed)
+        if out:  # after the step's frames: a lockstep plant holding for it goes on
+            out.append(self._schedule())
         return out
 
     def summary(self) -> dict:
         return {"node": self.name, "steps_sent": self.sent_steps,
                 "faults": self.faults.as_dict()}
+
+    def _schedule(self):
+        pending = bool(self.timeline)
+        return self.enc.encode("TestCellSchedule", {
+            "NextStepCycle": self.timeline[0].cycle % (1 << self._cycle_bits) if pending else 0,
+            "StepPending": int(pending), "StepsLeft": min(len(self.timeline), 0xFFFF)})
 
     def _frames(self, which: set[str] | None = None):
         s = self.state

@@ -15,7 +15,10 @@ Pacing: ``realtime`` places these steps on the clock at the engine speed;
 ``lockstep`` does them as soon as the previous answer arrived (the spark, then
 the host's correction of the cycle), with timeouts, so a seeded run repeats
 frame for frame. The test cell changes speed, load and water from a given
-cycle on (``TestCellCommand`` / ``TestCellOperatingPoint`` carry FromCycle).
+cycle on (``TestCellCommand`` / ``TestCellOperatingPoint`` carry FromCycle); in
+lockstep the plant holds the cycle of the test cell's next change
+(``TestCellSchedule``) until the change has arrived, so a late test cell
+delays the loop instead of moving its step.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from dbc import segment_buffer
+from dbc import extend_next_cycle, segment_buffer
 from dbc.runtime import NodeBase, Timers
 from plant.engine import EngineConfig, run_cycle
 from plant.measurement import measure_cycle
@@ -65,7 +68,7 @@ class PlantNodeConfig:
     # can stall a healthy thread for a second and a timeout costs the
     # reproducibility that lockstep is for.
     spark_timeout_s: float = 5.0
-    answer_timeout_s: float = 5.0
+    answer_timeout_s: float = 5.0  # the host's correction; also a held test-cell step
     peer_timeout_s: float = 10.0  # how long to wait for the other nodes at start
     max_lateness_s: float = 0.002  # real time: later than this is an overrun
     heartbeat_period_s: float = 0.1
@@ -111,8 +114,9 @@ class PlantNode(NodeBase):
         self.cfg = config
         self.pace = pace
         # frames carry the cycle modulo their field; matched once per frame
-        self._cycle_modulo = 1 << self.rx.contract.cycle_signal(
+        self._cycle_bits = self.rx.contract.cycle_signal(
             self.rx.contract.message("EcuSpark")).length
+        self._cycle_modulo = 1 << self._cycle_bits
         self.monitored = list(SAAB_23.firing_order[: config.cylinders])
         self.slot = {c: SAAB_23.firing_order.index(c) for c in self.monitored}
         self.engine = EngineConfig.from_preset(config.preset)
@@ -129,6 +133,12 @@ class PlantNode(NodeBase):
         self.misfires = 0
         self.spark_missing = 0
         self.answer_timeouts = 0
+        # Lockstep hold for the test cell: the first cycle whose scheduled change has
+        # not arrived yet (None: nothing scheduled), and the event held for it.
+        self.step_hold: int | None = None
+        self.held: _Event | None = None
+        self.step_holds = 0  # times the plant waited for the test cell
+        self.step_timeouts = 0
         self.overruns = 0
         self.overrun_s = 0.0
         self._angle0 = 0.0
@@ -202,7 +212,7 @@ class PlantNode(NodeBase):
         if self.pace == "realtime":
             self._open_next(now)
         else:
-            out += self._request(self._open_next(now), now)
+            out += self._request_or_hold(self._open_next(now), now)
         return out
 
     def _open_next(self, now: float) -> _Event:
@@ -239,6 +249,11 @@ class PlantNode(NodeBase):
             elif kind == "answer_timeout":  # lockstep: the host did not answer
                 self.answer_timeouts += 1
                 out += self._advance(now)
+            elif kind == "step_timeout":  # lockstep: the test cell's change never came
+                self.step_timeouts += 1
+                self.step_hold = None
+                if self.held is not None:
+                    out += self._release(now)
         return out
 
     def on_frame(self, msg, now: float):
@@ -252,7 +267,7 @@ class PlantNode(NodeBase):
                 if not self.waiting_for:
                     return self._begin(now)
             if rx.name.startswith("TestCell"):
-                self._on_testcell(rx.name, s, now)
+                self._on_testcell(rx.name, s, now)  # nothing is held before the start
             return []
         if rx.name == "EcuSpark":
             ev = self._match(int(s["Cylinder"]), int(s["Cycle"]))
@@ -268,8 +283,8 @@ class PlantNode(NodeBase):
             if ev is not None and ("answer_timeout", ev.index) in self.timers:
                 self.timers.cancel(("answer_timeout", ev.index))
                 return self._advance(now)
-        elif rx.name in ("TestCellCommand", "TestCellOperatingPoint"):
-            self._on_testcell(rx.name, s, now)
+        elif rx.name.startswith("TestCell"):
+            return self._on_testcell(rx.name, s, now)
         return []
 
     def summary(self) -> dict:
@@ -279,6 +294,8 @@ class PlantNode(NodeBase):
             "misfires": self.misfires,
             "spark_missing": self.spark_missing,
             "answer_timeouts": self.answer_timeouts,
+            "step_holds": self.step_holds,
+            "step_timeouts": self.step_timeouts,
             "peers_missing": self.peers_missing,
             "realtime_overruns": self.overruns,
             "realtime_overrun_ms_total": 1e3 * self.overrun_s,
@@ -373,7 +390,26 @@ class PlantNode(NodeBase):
             self.events.pop(index)
         if self.next_index >= self.total:
             return self._finish(now)
-        return self._request(self._open_next(now), now)
+        return self._request_or_hold(self._open_next(now), now)
+
+    def _request_or_hold(self, ev: _Event, now: float):
+        """Lockstep: trigger ``ev``, unless the test cell's next change takes effect
+        at or before its cycle and has not arrived: then hold it (with a timeout)."""
+        if self._holds(ev):
+            self.step_holds += 1
+            self.held = ev
+            self.timers.set(("step_timeout", ev.index), now + self.cfg.answer_timeout_s)
+            return []
+        return self._request(ev, now)
+
+    def _holds(self, ev: _Event) -> bool:
+        return self.step_hold is not None and ev.cycle >= self.step_hold
+
+    def _release(self, now: float):
+        """Trigger the held event (its change arrived, or the wait timed out)."""
+        ev, self.held = self.held, None
+        self.timers.cancel(("step_timeout", ev.index))
+        return self._request(ev, now)
 
     def _finish(self, now: float):
         self._stopped = True
@@ -381,14 +417,31 @@ class PlantNode(NodeBase):
         self.timers = Timers()
         return [self.heartbeat.frame(now, "stopping", self.faults.total)]
 
-    def _on_testcell(self, name: str, s: dict, now: float) -> None:
+    def _on_testcell(self, name: str, s: dict, now: float):
+        if name == "TestCellSchedule":
+            if not int(s["StepPending"]):
+                self.step_hold = None
+            else:
+                here = self.held.cycle if self.held is not None else self._cycle_now()
+                self.step_hold = extend_next_cycle(int(s["NextStepCycle"]), here,
+                                                   self._cycle_bits)
+            # A repeat that still announces the held cycle keeps the wait (and its timeout).
+            if self.held is not None and not self._holds(self.held):
+                return self._release(now)
+            return []
         changes: dict = {}
         if name == "TestCellCommand":
             changes["water"] = float(s["WaterInjection"]) / 100.0
         else:
             changes["rpm"] = float(s["SpeedDemand"])
             changes["map_kpa"] = float(s["ManifoldPressureDemand"])
-        self.pending.append((int(s["FromCycle"]), changes))
+        self.pending.append((self.from_cycle(name, int(s["FromCycle"]), self._cycle_now()),
+                             changes))
+        return []
+
+    def _cycle_now(self) -> int:
+        """The cycle of the latest event opened (0 before the first)."""
+        return max(self.next_index - 1, 0) // len(self.monitored)
 
 
 def _finite(x: float) -> float:

@@ -27,10 +27,10 @@ def test_fd_frame_bits_hand_computed():
 def test_hand_computed_load_classic_500k():
     r = bus_load(1000, 1, classic=True, bitrate=500_000)
     # per combustion: EngineState, EcuSpark, HostCorrection, HostReference, PlantTruth,
-    # PlantTruthBurn + 2 x 32 classic buffer segments = 70 frames; cyclic: TestCellCommand and
-    # TestCellOperatingPoint 10/s each, EngineTemps 1/s, 5 heartbeats x 10/s =
-    # 71 frames/s; every frame 135 bits
-    frames = 70 * 1000 / 120 + 71
+    # PlantTruthBurn + 2 x 32 classic buffer segments = 70 frames; cyclic: TestCellCommand,
+    # TestCellOperatingPoint and TestCellSchedule 10/s each, EngineTemps 1/s, 5 heartbeats
+    # x 10/s = 81 frames/s; every frame 135 bits
+    frames = 70 * 1000 / 120 + 81
     assert r["frames_per_s"] == pytest.approx(frames)
     assert r["bits_per_s"]["nominal"] == pytest.approx(135 * frames)
     assert r["bits_per_s"]["data"] == 0
@@ -41,7 +41,7 @@ def test_hand_computed_load_fd_500k_2m():
     r = bus_load(1000, 1)
     classic_t, fd_t = 135 / 500e3, 33 / 500e3 + 679 / 2e6
     per_combustion = 6 * classic_t + 8 * fd_t  # 4 ion + 4 pressure segments
-    expected = per_combustion * 1000 / 120 + 71 * classic_t
+    expected = per_combustion * 1000 / 120 + 81 * classic_t
     assert r["load"] == pytest.approx(expected)
     assert r["messages"]["IonBuffer"]["frames_per_s"] == pytest.approx(4 * 1000 / 120)
     assert r["messages"]["IonBuffer"]["bits_data"] == 679

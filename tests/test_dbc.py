@@ -34,6 +34,8 @@ DIMENSIONLESS = {
     "Counter",
     "FaultCount",
     "TrimCycles",
+    "NextStepCycle",
+    "StepsLeft",
 }
 EXPECTED_UNITS = {
     "EngineSpeed": "rpm",

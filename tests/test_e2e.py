@@ -22,6 +22,7 @@ from dbc import (
     load_contract,
     segment_buffer,
 )
+from dbc.contract import COMMAND_CYCLE_SIGNALS
 
 CONTRACT = load_contract()
 
@@ -368,12 +369,24 @@ def test_encoder_packs_exactly_what_cantools_strict_packs_and_refuses_the_same()
                 assert bytes(ours) == ref, m.name
             numeric = [s for s in m.signals if not s.choices
                        and s.name not in ("Crc", "AliveCounter")
-                       and contract.cycle_signal(m) is not s]
+                       and contract.cycle_signal(m) is not s
+                       and s.name not in COMMAND_CYCLE_SIGNALS]  # these wrap (below)
             for s in numeric:
                 with pytest.raises(ValueError, match=f"{m.name}.{s.name}"):
                     enc.encode(m.name, _random_values(m, rng, outside=s.name))
                 with pytest.raises(Exception):  # noqa: B017 - cantools refuses it too
                     m.encode(_random_values(m, rng, outside=s.name), scaling=True, strict=True)
+
+
+def test_command_cycles_wrap_like_the_cycle_counter_past_65535():
+    """A test cell running past 65,535 cycles sends its FromCycle and NextStepCycle
+    modulo the field (cantools would refuse them); receivers extend them back."""
+    enc, rx = Encoder(), Checker("Plant")
+    sent = enc.encode("TestCellCommand", {**SAMPLE["TestCellCommand"], "FromCycle": 70_000})
+    assert rx.check(sent).signals["FromCycle"] == 70_000 - 65_536
+    sched = enc.encode("TestCellSchedule", {"NextStepCycle": 131_072 + 5, "StepPending": 1,
+                                            "StepsLeft": 1})
+    assert rx.check(sched).signals["NextStepCycle"] == 5
 
 
 def test_scalar_codec_is_bit_exact_with_cantools_on_every_scalar_message():

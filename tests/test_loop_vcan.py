@@ -98,9 +98,10 @@ def rows_of(out: Path) -> list[dict]:
 
 def counters(summary: dict) -> str:
     """The node counters that tell a slow run from a lossy one (for assertion messages)."""
-    keys = ("cylinder_cycles", "answer_timeouts", "spark_missing", "peers_missing", "sparks",
-            "deadline_misses", "late_corrections", "estimates", "status", "rows",
-            "incomplete_rows", "frames_sent", "frames_received", "send_errors")
+    keys = ("cylinder_cycles", "answer_timeouts", "step_holds", "step_timeouts",
+            "spark_missing", "peers_missing", "sparks", "deadline_misses", "late_corrections",
+            "estimates", "status", "rows", "incomplete_rows", "frames_sent", "frames_received",
+            "send_errors")
     nodes = {role: {k: n[k] for k in keys if k in n} | {"faults": n["faults"]["by_message"]}
              for role, n in summary.get("nodes", {}).items()}
     return json.dumps({"wall_s": summary.get("wall_s"), "errors": summary.get("errors"),
@@ -118,7 +119,7 @@ def assert_complete(rc: int, summary: dict | None, out: Path, cycles: int) -> li
     assert sorted(summary["nodes"]) == sorted(ROLES), why
     plant = summary["nodes"]["plant"]
     assert plant["finished"] and plant["peers_missing"] == [], why
-    assert plant["answer_timeouts"] == plant["spark_missing"] == 0, why
+    assert plant["answer_timeouts"] == plant["spark_missing"] == plant["step_timeouts"] == 0, why
     assert summary["nodes"]["host"]["estimates"] == cycles, why
     assert summary["nodes"]["recorder"]["incomplete_rows"] == 0, why
     assert all(n["send_errors"] == 0 for n in summary["nodes"].values()), why

@@ -1,0 +1,169 @@
+"""The test cell's cycles: a late test cell delays a lockstep loop, never moves its step,
+and its commands land on their cycle past the 16-bit wrap of the cycle fields.
+
+Nothing else in lockstep waits for the test cell, so a change is only on time if the
+test cell reacts to EngineState within its lead (two cycles). On a loaded machine it
+may not; the plant then holds the cycle that ``TestCellSchedule`` announced until the
+change has arrived (or a timeout). These tests drive the two nodes by hand, with the
+ECU's and the host's answers made up, so the test cell's lateness is exact.
+"""
+
+import pytest
+
+from dbc import Checker, Encoder, extend_from_cycle, extend_next_cycle
+from ecu.config import EcuConfig
+from ecu.node import EcuNode
+from pc_host.testcell import CellState, Step, TestCellNode
+from plant.node import PlantNode, PlantNodeConfig
+
+ENC = Encoder()
+READ = Checker("Recorder", classic=None)
+
+
+def decoded(frames, name):
+    rx = [READ.check(m) for m in frames]
+    return [r.signals for r in rx if r is not None and r.ok and r.name == name]
+
+
+class Loop:
+    """A lockstep plant whose ECU and host answer at once. A ``prompt`` test cell sees
+    each plant frame as it is sent; otherwise only when the test calls
+    :meth:`cell_catches_up`."""
+
+    def __init__(self, cycles=8, step_cycle=4, timeout_s=5.0, prompt=False):
+        self.plant = PlantNode(PlantNodeConfig(cycles=cycles, answer_timeout_s=timeout_s,
+                                               spark_timeout_s=timeout_s))
+        self.cell = TestCellNode(CellState(), [Step(cycle=step_cycle, water=1.0)])
+        self.prompt = prompt
+        self.to_cell = []  # plant frames the test cell has not seen yet
+        self.states = []  # EngineState signals, in order
+        self.now = 0.0
+        self.feed(self.cell.start(self.now))  # initial command and schedule
+        self.take(self.plant.start(self.now))
+
+    def feed(self, frames):
+        """Test-cell frames to the plant (what the plant answers goes round the loop)."""
+        for m in frames:
+            self.take(self.plant.on_frame(m, self.now))
+
+    def take(self, frames):
+        """Plant frames: the test cell may see them; the made-up ECU and host answer
+        each EngineState at once."""
+        self.to_cell += frames
+        if self.prompt:
+            self.cell_catches_up()
+        for s in decoded(frames, "EngineState"):
+            self.states.append(s)
+            key = {"Cylinder": int(s["Cylinder"]), "Cycle": int(s["Cycle"])}
+            spark = self.plant.on_frame(ENC.encode("EcuSpark", {
+                **key, "SparkAdvance": 20.0, "Correction": 0.0}), self.now)
+            answer = self.plant.on_frame(ENC.encode("HostCorrection", {
+                **key, "Correction": 0.0, "PppEstimate": 16.0, "EstimateStatus": "ok"}),
+                self.now)
+            self.take(spark + answer)
+
+    def cell_catches_up(self):
+        frames, self.to_cell = self.to_cell, []
+        for m in frames:
+            self.feed(self.cell.on_frame(m, self.now))
+
+
+def cycles_seen(loop):
+    return [int(s["Cycle"]) for s in loop.states]
+
+
+def test_a_stalled_test_cell_holds_the_plant_at_its_step_and_the_step_lands_on_time():
+    loop = Loop()
+    # The test cell sees nothing: the plant runs up to the announced step and holds it.
+    assert cycles_seen(loop) == [0, 1, 2, 3]
+    assert loop.plant.held is not None and loop.plant.held.cycle == 4
+    # The test cell catches up: the change (FromCycle 4) and a schedule past it arrive,
+    # and the plant goes on with the water on from exactly cycle 4.
+    loop.cell_catches_up()
+    assert cycles_seen(loop)[:5] == [0, 1, 2, 3, 4]
+    water = [float(s["WaterInjection"]) for s in loop.states]
+    assert water[:5] == [0.0, 0.0, 0.0, 0.0, 100.0]
+    assert loop.plant.step_timeouts == 0 and loop.plant.held is None
+    assert loop.plant.summary()["step_holds"] == 1
+
+
+def test_a_prompt_test_cell_costs_no_hold():
+    loop = Loop(prompt=True)
+    water = [float(s["WaterInjection"]) for s in loop.states]
+    assert cycles_seen(loop) == list(range(8)) and loop.plant.finished
+    assert water == [0.0] * 4 + [100.0] * 4
+    assert loop.plant.step_holds == loop.plant.step_timeouts == 0
+
+
+def test_a_stuck_test_cell_is_waited_for_only_up_to_the_timeout_and_counted():
+    loop = Loop(timeout_s=0.5)
+    assert cycles_seen(loop) == [0, 1, 2, 3]
+    loop.now = 0.4
+    loop.take(loop.plant.on_timer(loop.now))
+    # its cyclic repeats still announce cycle 4: the wait goes on, its timeout does not move
+    loop.feed(loop.cell.on_timer(loop.now))
+    assert cycles_seen(loop) == [0, 1, 2, 3]
+    loop.now = 0.6
+    loop.take(loop.plant.on_timer(loop.now))
+    assert cycles_seen(loop) == list(range(8))  # went on without the change
+    assert [float(s["WaterInjection"]) for s in loop.states] == [0.0] * 8
+    assert loop.plant.step_timeouts == 1
+    assert loop.plant.summary()["step_timeouts"] == 1
+
+
+def test_the_schedule_says_what_comes_next_and_when_nothing_does():
+    cell = TestCellNode(CellState(), [Step(cycle=70000, controller=True),
+                                      Step(cycle=5, water=0.5)])
+    first = decoded(cell.start(0.0), "TestCellSchedule")
+    assert first == [{"NextStepCycle": 5, "StepPending": 1, "StepsLeft": 2}]
+    after = decoded(cell.on_frame(ENC.encode("EngineState", {
+        "Cylinder": 1, "Cycle": 3, "EngineSpeed": 1500.0, "ManifoldPressure": 55.0,
+        "WaterInjection": 0.0}), 0.01), "TestCellSchedule")
+    # the 16-bit field carries cycle 70000 modulo 65536; the plant extends it
+    assert after == [{"NextStepCycle": 70000 % 65536, "StepPending": 1, "StepsLeft": 1}]
+    empty = TestCellNode(CellState(), [])
+    assert decoded(empty.start(0.0), "TestCellSchedule")[0]["StepPending"] == 0
+
+
+@pytest.mark.parametrize("steps", [[], [Step(cycle=100, water=1.0)],
+                                   [Step(cycle=40_000, water=1.0)]])  # past half the field
+def test_no_hold_before_a_step_that_the_run_never_reaches(steps):
+    plant = PlantNode(PlantNodeConfig(cycles=3))
+    cell = TestCellNode(CellState(), steps)
+    for m in cell.start(0.0):
+        plant.on_frame(m, 0.0)
+    assert decoded(plant.start(0.0), "EngineState")
+    assert plant.held is None
+
+
+def test_command_cycles_are_read_in_the_window_they_can_be_in():
+    # a FromCycle is at most a few cycles ahead, but may be old (a repeat of the state)
+    assert extend_from_cycle(70_002 % 65_536, 70_000, 16) == 70_002
+    assert extend_from_cycle(4, 70_000, 16) == 65_540  # cycle 4's state, repeated: past
+    assert extend_from_cycle(4, 30_000, 16) == 4
+    # a next step may be far ahead, but at most a little behind (a late test cell)
+    assert extend_next_cycle(40_000, 0, 16) == 40_000
+    assert extend_next_cycle(65_535, 0, 16) == -1
+    assert extend_next_cycle(5, 70_000, 16) == 131_077
+
+
+def test_a_switch_lands_on_its_cycle_after_the_cycle_fields_wrapped():
+    """Cycle 70,000 (an 80-minute run at 1500 rpm): the closed-loop switch commanded
+    from 70,002 on takes effect there, and a repeat of an old state (FromCycle 4 on the
+    bus, as it was at the start) is not read as a change still to come."""
+    ecu = EcuNode(EcuConfig(), pace="realtime")  # fires without the host's answers
+    ecu.start(0.0)
+    ecu.logic.state(1).last_cycle = 69_999  # as after a long run
+
+    def fire(cycle):
+        state = ENC.encode("EngineState", {"Cylinder": 1, "Cycle": cycle, "EngineSpeed": 1500.0,
+                                           "ManifoldPressure": 55.0, "WaterInjection": 0.0})
+        return decoded(ecu.on_frame(state, 0.0), "EcuSpark")[0]["ClosedLoop"]
+
+    command = {"ClosedLoopEnable": 0, "FeedbackSource": "ion", "FromCycle": 4,
+               "PppReference": 16.0, "WaterInjection": 0.0}
+    assert fire(70_000) == 0
+    ecu.on_frame(ENC.encode("TestCellCommand", command), 0.0)  # old state, repeated
+    ecu.on_frame(ENC.encode("TestCellCommand", {**command, "ClosedLoopEnable": 1,
+                                                "FromCycle": 70_002}), 0.0)
+    assert [fire(k) for k in (70_001, 70_002, 70_003)] == [0, 1, 1]
