@@ -106,33 +106,23 @@ def run_one(job: tuple[str, str, int, int, str]) -> dict:
             "cycles": {k: cycles[k].tolist() for k in keep}}
 
 
-def water_steps(c: dict, band: float = 1.0, hold: int = 10) -> list[dict]:
-    """Settle figures after each switch of the water, per cylinder (the water
-    switches are the segments; the same zero-phase and causal filters)."""
-    from pc_host.analysis import first_settled, reference_target, segment_zero_phase
-    from pc_host.controller import lp_filter
+def water_steps(c: dict) -> list[dict]:
+    """Settle figures after each switch of the water, per cylinder: the step
+    figures of the reference steps, with the water switches as the segments (the
+    first segment, the loop pulling the base map in, is not a water step)."""
+    from pc_host.analysis import step_metrics
 
     out = []
     for cyl in sorted(set(c["cylinder"].astype(int))):
         sel = c["cylinder"] == cyl
-        true = np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel])
-        lp = np.array(lp_filter(true))
-        used = c["ppp_ref_used_deg"][sel] if "ppp_ref_used_deg" in c else None
-        ref = reference_target(c["ppp_ref_deg"][sel], used)
-        sa, water = c["spark_advance_deg"][sel], c["water_on"][sel]
-        edges = list(np.flatnonzero(np.diff(water)) + 1)
-        zp = segment_zero_phase(true, [0] + edges)
-        edges.append(len(water))
-        for a, b in zip(edges[:-1], edges[1:], strict=True):
-            k = first_settled(zp[a:b], ref[a:b], band, hold)
-            s0 = a + (k if k is not None else b - a)
-            out.append({"from_cycle": int(c["cycle"][sel][a]), "cycles": int(b - a),
-                        "settle_cycles": k,
-                        "settle_cycles_causal_lp": first_settled(lp[a:b], ref[a:b], band, hold),
-                        "ppp_error_deg": float(np.nanmean(true[s0:b] - ref[s0:b]))
-                        if b - s0 > 1 else math.nan,
-                        "sa_std_deg": float(np.std(sa[s0:b])) if b - s0 > 1 else math.nan,
-                        "peak_deviation_deg": float(np.nanmax(np.abs(zp[a:b] - ref[a:b])))})
+        cycle, water = c["cycle"][sel], c["water_on"][sel]
+        steps = step_metrics(
+            cycle, c["ppp_ref_deg"][sel],
+            np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel]),
+            c["spark_advance_deg"][sel], c["controller_on"][sel],
+            ppp_ref_used=c["ppp_ref_used_deg"][sel] if "ppp_ref_used_deg" in c else None,
+            starts=[0, *(np.flatnonzero(np.diff(water)) + 1).tolist()])
+        out += [s for s in steps if s["from_cycle"] != int(cycle[0])]
     return out
 
 

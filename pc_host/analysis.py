@@ -100,9 +100,15 @@ def reference_target(ppp_ref, ppp_ref_used=None) -> np.ndarray:
 
 
 def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float = BAND_DEG,
-                 hold: int = 10, settle_skip: int = 0, ppp_ref_used=None) -> list[dict]:
+                 hold: int = 10, settle_skip: int = 0, ppp_ref_used=None,
+                 starts: list[int] | None = None) -> list[dict]:
     """One dict per step of the commanded reference (one cylinder's rows, in
-    cycle order); settle and error against :func:`reference_target`."""
+    cycle order); settle and error against :func:`reference_target`.
+
+    ``starts``: row indices where the segments begin instead of the reference's
+    steps (e.g. the switches of a disturbance, for the settle after each).
+    Segments with the controller off throughout, or too short to settle, are
+    left out."""
     cycle = np.asarray(cycle, float)
     ref = np.asarray(ppp_ref, float)
     target = reference_target(ref, ppp_ref_used)
@@ -110,7 +116,8 @@ def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float
     spark = np.asarray(spark, float)
     on = np.asarray(controller_on, float) > 0
     lp = np.array(lp_filter(true))
-    starts = segment_starts(ref, on)
+    if starts is None:
+        starts = segment_starts(ref, on)
     zp = segment_zero_phase(true, starts)
     ends = starts[1:] + [len(ref)]
     out = []
@@ -120,6 +127,7 @@ def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float
         settle = first_settled(zp[a:b], target[a:b], band_deg, hold)
         s0 = a + (settle if settle is not None else b - a) + settle_skip
         err = true[s0:b] - target[s0:b]
+        deviation = np.abs(zp[a:b] - target[a:b])
         out.append({
             "from_cycle": int(cycle[a]),
             "cycles": int(b - a),
@@ -128,6 +136,8 @@ def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float
             "settle_cycles_causal_lp": first_settled(lp[a:b], target[a:b], band_deg, hold),
             "ppp_error_deg": float(np.nanmean(err)) if np.isfinite(err).any() else math.nan,
             "sa_std_deg": float(np.nanstd(spark[s0:b])) if b - s0 > 1 else math.nan,
+            "peak_deviation_deg": (float(np.nanmax(deviation)) if np.isfinite(deviation).any()
+                                   else math.nan),
         })
     return out
 
