@@ -59,14 +59,16 @@ def held_cycles(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
     return np.asarray(run["features"])[win][ok], np.asarray(run["est"])[win][ok]
 
 
-def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
-              slope_cycles: int = SLOPE_CYCLES, rpm: float = 1500.0,
-              map_kpa: float = 55.0) -> dict:
-    """The trim point at one operating point, and its data. ``cycles`` per run
-    defaults to the trim's window: regressing on levels of as many cycles as
-    the live observer averages gives the least-squares predictor *for that
-    scatter* (gains shrunk as they should be; ``TrimPoint.trim`` shrinks them
-    further while fewer cycles are in)."""
+def collect(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
+            slope_cycles: int = SLOPE_CYCLES, rpm: float = 1500.0,
+            map_kpa: float = 55.0) -> dict:
+    """The calibration runs at one operating point (the slow part): the nominal
+    engine's trim point without gains, and per run of each calibration engine its
+    optimal-PPP shift ``dy`` and feature-offset level ``dd``. ``cycles`` per run
+    defaults to the trim's window: regressing on levels of as many cycles as the
+    live observer averages gives the least-squares predictor *for that scatter*
+    (gains shrunk as they should be; ``TrimPoint.trim`` shrinks them further
+    while fewer cycles are in)."""
     from pc_host.study import Disturbance, StudyConfig, _deterministic, _engine
     from pc_host.thermal_trim import TrimCalibration, TrimPoint, feature_level
     from plant.engine import mbt
@@ -92,7 +94,20 @@ def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
             rows.append({"water": w, "burn_scale": b, "c1_scale": c,
                          "mbt_ppp_deg": best.ppp_deg, "offset_level": dd[-1].tolist(),
                          "ppp_est_mean_deg": float(np.mean(p))})
-    dy, dd, engine = np.asarray(dy), np.asarray(dd), np.asarray(engine)
+    return {"rpm": rpm, "map_kpa": map_kpa, "base": base, "rows": rows,
+            "dy": np.asarray(dy), "dd": np.asarray(dd), "engine": np.asarray(engine),
+            "cycles": cycles, "warmup": warmup, "repeats": repeats}
+
+
+def fit(data: dict) -> dict:
+    """The trim point from :func:`collect`'s runs: least squares through the
+    origin (the nominal engine gets no trim), the scatter ratio ``noise_cycles``
+    from the repeats, and a leave-one-engine-out residual; where that is no
+    smaller than the spread of the optimal PPP, zero gains."""
+    from pc_host.thermal_trim import TrimPoint
+
+    dy, dd, engine, base = data["dy"], data["dd"], data["engine"], data["base"]
+    cycles, repeats = data["cycles"], data["repeats"]
     gain, *_ = np.linalg.lstsq(dd, dy, rcond=None)
     # scatter of b.d between repeats of one engine (noise of a ``cycles`` level)
     # against its spread between engines (signal): r = cycles * noise / signal
@@ -112,12 +127,18 @@ def calibrate(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
         # than no trim at all: no trim at this point
         gain, noise_cycles = np.zeros(2), 0.0
     point = TrimPoint(ppp0_deg=round(base.ppp0_deg, 4), f0=_rounded(base.f0),
-                      slope_per_deg=_rounded(slope), gain_deg=_rounded(gain),
+                      slope_per_deg=_rounded(base.slope_per_deg), gain_deg=_rounded(gain),
                       noise_cycles=round(noise_cycles, 1))
-    return {"rpm": rpm, "map_kpa": map_kpa, "point": point, "rows": rows,
-            "residual_sd_deg": float(np.std(dy - t)), "loo_residual_sd_deg": loo_sd,
-            "spread_sd_deg": spread_sd, "cycles": cycles, "warmup": warmup,
-            "repeats": repeats, "engines": len(groups)}
+    return {"rpm": data["rpm"], "map_kpa": data["map_kpa"], "point": point,
+            "rows": data["rows"], "residual_sd_deg": float(np.std(dy - t)),
+            "loo_residual_sd_deg": loo_sd, "spread_sd_deg": spread_sd, "cycles": cycles,
+            "warmup": data["warmup"], "repeats": repeats, "engines": len(groups)}
+
+
+def calibrate(**kwargs) -> dict:
+    """The trim point at one operating point, and its data (:func:`collect`'s
+    arguments; :func:`fit`'s result)."""
+    return fit(collect(**kwargs))
 
 
 def _rounded(x) -> tuple[float, ...]:
