@@ -36,12 +36,13 @@ def physical_to_counts(kind: str, values: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(raw, nan=0.0), 0, max_count).astype(np.uint16)
 
 
-#: Cycles of slack for the test cell's cycle fields (``FromCycle``, ``NextStepCycle``),
-#: which the bus carries modulo 2**16 like every cycle. A FromCycle is at most the test
-#: cell's lead (2 cycles) ahead of the engine, but may be any age: a repeat of the present
-#: state carries the cycle that state began at. A next step may be any distance ahead, but
-#: is at most a few cycles behind (a test cell running late). Reading each within a window
-#: that reaches this far in the unexpected direction keeps them right over any run length.
+#: Cycles of slack for the test cell's cycle fields, which the bus carries modulo their
+#: width like every cycle. A ``FromCycle`` (16 bits) is at most the test cell's lead (2
+#: cycles) ahead of the engine and, as the test cell dates a repeat of its present state
+#: no earlier than the latest engine cycle it has seen, only a test cell's lag behind it.
+#: A ``NextStepCycle`` (32 bits, as a step may be scheduled any distance ahead) is at most
+#: a test cell's lag behind. Reading each within a window that reaches this far in the
+#: unexpected direction keeps them right over any run length.
 COMMAND_CYCLE_SLACK = 1024
 
 

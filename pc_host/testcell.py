@@ -71,9 +71,10 @@ class TestCellNode(NodeBase):
         self.command_from = 0  # FromCycle of the latest command / operating point sent
         self.operating_from = 0
         self.sent_steps = 0
-        self._cycle_bits = self.enc.contract.message(
-            "TestCellSchedule").get_signal_by_name("NextStepCycle").length
+        self._cycle_bits = self.rx.contract.cycle_signal(
+            self.rx.contract.message("EngineState")).length
         self.engine_cycle = 0  # the latest engine cycle seen (EngineState), extended
+        self.engine_seen = False
 
     def start(self, now: float):
         # Steps at cycle 0 are part of the initial state.
@@ -98,7 +99,8 @@ class TestCellNode(NodeBase):
         # frames carry the cycle modulo 2**16; the timeline counts on past that
         cycle = extend_cycle(int(rx.signals["Cycle"]), self.engine_cycle, self._cycle_bits)
         self.engine_cycle = max(self.engine_cycle, cycle)
-        out = []
+        self.engine_seen = True  # the next schedule says so (see TestCellSchedule)
+        out, sent = [], False
         while self.timeline and self.timeline[0].cycle - self.lead <= cycle:
             step = self.timeline.pop(0)
             changed = {n for n in COMMAND_FIELDS + OPERATING_FIELDS
@@ -109,8 +111,9 @@ class TestCellNode(NodeBase):
             if changed & set(OPERATING_FIELDS):
                 self.operating_from = step.cycle
             self.sent_steps += 1
+            sent = True
             out += self._frames(changed)
-        if out:  # after the step's frames: a lockstep plant holding for it goes on
+        if sent:  # after the step's frames: a lockstep plant holding for it goes on
             out.append(self._schedule())
         return out
 
@@ -121,19 +124,28 @@ class TestCellNode(NodeBase):
     def _schedule(self):
         pending = bool(self.timeline)
         return self.enc.encode("TestCellSchedule", {
-            "NextStepCycle": self.timeline[0].cycle % (1 << self._cycle_bits) if pending else 0,
-            "StepPending": int(pending), "StepsLeft": min(len(self.timeline), 0xFFFF)})
+            "NextStepCycle": self.timeline[0].cycle if pending else 0,  # encoder wraps it
+            "StepPending": int(pending), "EngineSeen": int(self.engine_seen),
+            "StepsLeft": min(len(self.timeline), 0xFFFF)})
 
     def _frames(self, which: set[str] | None = None):
+        """The present state's frames (``which``: of the fields a step changed; None:
+        all of them, a repeat). A repeat is dated no earlier than the latest engine
+        cycle seen: the same state from a later cycle, so the 16-bit FromCycle never
+        ages past what receivers can place (dbc.extend_from_cycle)."""
         s = self.state
         out = []
+        command_from, operating_from = self.command_from, self.operating_from
+        if which is None:
+            command_from = max(command_from, self.engine_cycle)
+            operating_from = max(operating_from, self.engine_cycle)
         if which is None or which & set(COMMAND_FIELDS):
             out.append(self.enc.encode("TestCellCommand", {
                 "ClosedLoopEnable": int(s.controller), "FeedbackSource": s.feedback,
-                "FromCycle": self.command_from, "PppReference": s.ppp_ref_deg,
+                "FromCycle": command_from, "PppReference": s.ppp_ref_deg,
                 "WaterInjection": 100.0 * s.water}))
         if which is None or which & set(OPERATING_FIELDS):
             out.append(self.enc.encode("TestCellOperatingPoint", {
-                "FromCycle": self.operating_from, "SpeedDemand": s.rpm,
+                "FromCycle": operating_from, "SpeedDemand": s.rpm,
                 "ManifoldPressureDemand": s.map_kpa}))
         return out

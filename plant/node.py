@@ -137,8 +137,17 @@ class PlantNode(NodeBase):
         # not arrived yet (None: nothing scheduled), and the event held for it.
         self.step_hold: int | None = None
         self.held: _Event | None = None
+        self.triggered_cycle = -1  # the latest cycle whose EngineState went out
         self.step_holds = 0  # times the plant waited for the test cell
         self.step_timeouts = 0
+        self.late_steps = 0  # changes announced for a cycle already triggered
+        self._late_step: int | None = None
+        # whether the test cell follows the engine (sees every EngineState, so a hold
+        # for it ends): see _follow
+        self.cell_follows = False
+        self._cell_said_seen = False
+        self._next_step_bits = self.rx.contract.message(
+            "TestCellSchedule").get_signal_by_name("NextStepCycle").length
         self.overruns = 0
         self.overrun_s = 0.0
         self._angle0 = 0.0
@@ -296,6 +305,7 @@ class PlantNode(NodeBase):
             "answer_timeouts": self.answer_timeouts,
             "step_holds": self.step_holds,
             "step_timeouts": self.step_timeouts,
+            "late_steps": self.late_steps,
             "peers_missing": self.peers_missing,
             "realtime_overruns": self.overruns,
             "realtime_overrun_ms_total": 1e3 * self.overrun_s,
@@ -327,6 +337,7 @@ class PlantNode(NodeBase):
 
     def _request(self, ev: _Event, now: float):
         self._apply_pending(ev.cycle, now)
+        self.triggered_cycle = max(self.triggered_cycle, ev.cycle)
         if self.pace == "lockstep":
             self.timers.set(("spark_timeout", ev.index), now + self.cfg.spark_timeout_s)
         env = self.engine.environment
@@ -403,7 +414,10 @@ class PlantNode(NodeBase):
         return self._request(ev, now)
 
     def _holds(self, ev: _Event) -> bool:
-        return self.step_hold is not None and ev.cycle >= self.step_hold
+        """``ev`` is the first event of the announced step's cycle. A step for a cycle
+        already triggered cannot be put back on time: it is late, not waited for."""
+        return (self.step_hold is not None
+                and self.triggered_cycle < self.step_hold <= ev.cycle)
 
     def _release(self, now: float):
         """Trigger the held event (its change arrived, or the wait timed out)."""
@@ -419,12 +433,17 @@ class PlantNode(NodeBase):
 
     def _on_testcell(self, name: str, s: dict, now: float):
         if name == "TestCellSchedule":
-            if not int(s["StepPending"]):
-                self.step_hold = None
-            else:
-                here = self.held.cycle if self.held is not None else self._cycle_now()
-                self.step_hold = extend_next_cycle(int(s["NextStepCycle"]), here,
-                                                   self._cycle_bits)
+            self.step_hold = None
+            self._follow(bool(int(s["EngineSeen"])))
+            if int(s["StepPending"]):
+                step = extend_next_cycle(int(s["NextStepCycle"]), max(self.triggered_cycle, 0),
+                                         self._next_step_bits)
+                if step <= self.triggered_cycle:  # too late to wait for
+                    if step != self._late_step:  # counted once, not per repeat
+                        self.late_steps += 1
+                        self._late_step = step
+                elif self.cell_follows:
+                    self.step_hold = step
             # A repeat that still announces the held cycle keeps the wait (and its timeout).
             if self.held is not None and not self._holds(self.held):
                 return self._release(now)
@@ -438,6 +457,18 @@ class PlantNode(NodeBase):
         self.pending.append((self.from_cycle(name, int(s["FromCycle"]), self._cycle_now()),
                              changes))
         return []
+
+    def _follow(self, engine_seen: bool) -> None:
+        """A test cell follows the engine if it was there before the first cycle or
+        says it has seen an EngineState; one that said so and then says it has not
+        has restarted, and is not waited for until it has seen the engine again
+        (waiting for a test cell that never sees the EngineState it acts on would
+        end only in the timeout)."""
+        if self.triggered_cycle < 0 or engine_seen:
+            self.cell_follows = True
+        elif self._cell_said_seen:
+            self.cell_follows = False
+        self._cell_said_seen = engine_seen
 
     def _cycle_now(self) -> int:
         """The cycle of the latest event opened (0 before the first)."""

@@ -379,14 +379,14 @@ def test_encoder_packs_exactly_what_cantools_strict_packs_and_refuses_the_same()
 
 
 def test_command_cycles_wrap_like_the_cycle_counter_past_65535():
-    """A test cell running past 65,535 cycles sends its FromCycle and NextStepCycle
-    modulo the field (cantools would refuse them); receivers extend them back."""
+    """A test cell running past 65,535 cycles sends its FromCycle (and NextStepCycle,
+    past 2**32) modulo the field (cantools would refuse them); receivers extend them."""
     enc, rx = Encoder(), Checker("Plant")
     sent = enc.encode("TestCellCommand", {**SAMPLE["TestCellCommand"], "FromCycle": 70_000})
     assert rx.check(sent).signals["FromCycle"] == 70_000 - 65_536
-    sched = enc.encode("TestCellSchedule", {"NextStepCycle": 131_072 + 5, "StepPending": 1,
-                                            "StepsLeft": 1})
-    assert rx.check(sched).signals["NextStepCycle"] == 5
+    sched = enc.encode("TestCellSchedule", {"NextStepCycle": 2**32 + 5, "StepPending": 1,
+                                            "EngineSeen": 1, "StepsLeft": 1})
+    assert rx.check(sched).signals["NextStepCycle"] == 5  # 32 bits: wraps only there
 
 
 def test_scalar_codec_is_bit_exact_with_cantools_on_every_scalar_message():

@@ -109,24 +109,32 @@ def test_a_stuck_test_cell_is_waited_for_only_up_to_the_timeout_and_counted():
     assert [float(s["WaterInjection"]) for s in loop.states] == [0.0] * 8
     assert loop.plant.step_timeouts == 1
     assert loop.plant.summary()["step_timeouts"] == 1
+    # its repeats still announce cycle 4, now behind the engine: late, counted once, and
+    # not waited for again
+    for now in (0.7, 0.8):
+        loop.feed(loop.cell.on_timer(now))
+    assert loop.plant.late_steps == 1 and loop.plant.step_holds == 1
 
 
 def test_the_schedule_says_what_comes_next_and_when_nothing_does():
     cell = TestCellNode(CellState(), [Step(cycle=70000, controller=True),
                                       Step(cycle=5, water=0.5)])
     first = decoded(cell.start(0.0), "TestCellSchedule")
-    assert first == [{"NextStepCycle": 5, "StepPending": 1, "StepsLeft": 2}]
+    assert first == [{"NextStepCycle": 5, "StepPending": 1, "EngineSeen": 0, "StepsLeft": 2}]
     after = decoded(cell.on_frame(ENC.encode("EngineState", {
         "Cylinder": 1, "Cycle": 3, "EngineSpeed": 1500.0, "ManifoldPressure": 55.0,
         "WaterInjection": 0.0}), 0.01), "TestCellSchedule")
-    # the 16-bit field carries cycle 70000 modulo 65536; the plant extends it
-    assert after == [{"NextStepCycle": 70000 % 65536, "StepPending": 1, "StepsLeft": 1}]
+    # 32 bits: a step may be scheduled any distance ahead; the test cell has seen the engine
+    assert after == [{"NextStepCycle": 70000, "StepPending": 1, "EngineSeen": 1,
+                      "StepsLeft": 1}]
     empty = TestCellNode(CellState(), [])
     assert decoded(empty.start(0.0), "TestCellSchedule")[0]["StepPending"] == 0
 
 
 @pytest.mark.parametrize("steps", [[], [Step(cycle=100, water=1.0)],
-                                   [Step(cycle=40_000, water=1.0)]])  # past half the field
+                                   [Step(cycle=40_000, water=1.0)],  # past half of 16 bits
+                                   [Step(cycle=65_000, water=1.0)],  # within 1,024 of 2**16
+                                   [Step(cycle=70_000, water=1.0)]])  # past 2**16
 def test_no_hold_before_a_step_that_the_run_never_reaches(steps):
     plant = PlantNode(PlantNodeConfig(cycles=3))
     cell = TestCellNode(CellState(), steps)
@@ -167,3 +175,69 @@ def test_a_switch_lands_on_its_cycle_after_the_cycle_fields_wrapped():
     ecu.on_frame(ENC.encode("TestCellCommand", {**command, "ClosedLoopEnable": 1,
                                                 "FromCycle": 70_002}), 0.0)
     assert [fire(k) for k in (70_001, 70_002, 70_003)] == [0, 1, 1]
+
+
+def test_a_test_cell_that_joins_late_is_not_waited_for():
+    """A test cell that starts after the plant's first cycle has not seen the
+    EngineState its next step waits on, and will not while the plant holds: the plant
+    does not hold for it until it says it has seen the engine (``EngineSeen``). A
+    step already behind the engine is counted late."""
+    plant = PlantNode(PlantNodeConfig(cycles=12))  # no peers: it starts alone
+    answered = []
+
+    def answer(frames):
+        for s in decoded(frames, "EngineState"):
+            key = {"Cylinder": int(s["Cylinder"]), "Cycle": int(s["Cycle"])}
+            answered.append(key["Cycle"])
+            return (plant.on_frame(ENC.encode("EcuSpark", {
+                **key, "SparkAdvance": 20.0, "Correction": 0.0}), 0.0)
+                + plant.on_frame(ENC.encode("HostCorrection", {
+                    **key, "Correction": 0.0, "PppEstimate": 16.0,
+                    "EstimateStatus": "ok"}), 0.0))
+        return []
+
+    frames = plant.start(0.0)
+    for _ in range(3):  # cycles 0..2 without a test cell
+        frames = answer(frames)
+    cell = TestCellNode(CellState(), [Step(cycle=1, water=1.0), Step(cycle=4, water=0.0)])
+    for m in cell.start(0.1):  # announces cycle 1: already behind the engine
+        frames += plant.on_frame(m, 0.1)
+    assert plant.late_steps == 1
+    for m in cell.on_timer(0.2):  # a repeat: counted once
+        frames += plant.on_frame(m, 0.2)
+    assert plant.late_steps == 1
+    while frames:
+        frames = answer(frames)
+    assert answered == list(range(12))
+    assert plant.finished and plant.step_holds == plant.step_timeouts == 0
+
+
+def test_a_restarted_test_cell_is_waited_for_again_once_it_has_seen_the_engine():
+    loop = Loop(cycles=8, step_cycle=100, prompt=True)
+    plant = loop.plant
+    assert plant.cell_follows
+    loop.feed(loop.cell.on_timer(0.1))  # its repeat: "I have seen the engine"
+    # ... it restarts: its first schedule says it has not seen the engine since
+    fresh = TestCellNode(CellState(), [Step(cycle=100, water=1.0)])
+    for m in fresh.start(0.2):
+        plant.on_frame(m, 0.2)
+    assert not plant.cell_follows
+    fresh.engine_seen = True  # it saw an EngineState
+    for m in fresh.on_timer(0.5):
+        plant.on_frame(m, 0.5)
+    assert plant.cell_follows
+
+
+def test_a_repeat_is_dated_no_earlier_than_the_engine_cycle_the_test_cell_saw():
+    """A repeat of a state set at cycle 4, sent at engine cycle 64,600, says "from
+    64,600": the same state, and a 16-bit FromCycle that receivers place in the past
+    (from 4 it would read as 936 cycles ahead, a change still to come)."""
+    cell = TestCellNode(CellState(), [Step(cycle=4, controller=True)])
+    cell.start(0.0)
+    for k in (2, 30_000, 60_000, 64_600):  # the engine runs on (extended step by step)
+        cell.on_frame(ENC.encode("EngineState", {
+            "Cylinder": 1, "Cycle": k, "EngineSpeed": 1500.0, "ManifoldPressure": 55.0,
+            "WaterInjection": 0.0}), 0.0)
+    repeat = decoded(cell.on_timer(1.0), "TestCellCommand")[0]
+    assert repeat["ClosedLoopEnable"] == 1
+    assert extend_from_cycle(int(repeat["FromCycle"]), 64_600, 16) == 64_600
