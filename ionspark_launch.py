@@ -74,7 +74,7 @@ def section_types() -> dict:
 
 def load(args: argparse.Namespace):
     """The scenario with the command line's overrides, as validated node configs."""
-    from pc_host.scenario import ScenarioError, load_scenario, shipped
+    from pc_host.scenario import ScenarioError, load_scenario, shipped, states_after_steps
 
     name = args.scenario or "water-injection"
     overrides = {"cycles": args.cycles, "seed": args.seed, "pace": args.pace,
@@ -92,6 +92,12 @@ def load(args: argparse.Namespace):
         plant.validate()
     except ValueError as exc:
         raise UsageError(f"scenario {sc.name}: {exc}") from None
+    for i, state in states_after_steps(cell, sc.timeline):  # the model covers every step
+        try:
+            replace(plant, rpm=state.rpm, map_kpa=state.map_kpa, water=state.water).validate()
+        except ValueError as exc:
+            raise UsageError(f"scenario {sc.name}: timeline step at cycle "
+                             f"{sc.timeline[i].cycle}: {exc}") from None
     return sc, {**sc.sections, "plant": plant}
 
 

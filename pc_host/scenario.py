@@ -109,6 +109,16 @@ def build(cls, values: dict, where: str):
     return obj
 
 
+def states_after_steps(initial: CellState, timeline) -> list[tuple[int, CellState]]:
+    """(index in ``timeline``, the test cell's state after that step), in the order
+    the steps take effect (by cycle; a tie in file order)."""
+    out, state = [], initial
+    for i, step in sorted(enumerate(timeline), key=lambda e: e[1].cycle):
+        state = step.apply(state)
+        out.append((i, state))
+    return out
+
+
 def load_scenario(name_or_path: str, section_types: dict[str, type],
                   overrides: dict | None = None,
                   reserved: dict[str, dict[str, str]] | None = None) -> Scenario:
@@ -157,6 +167,13 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
         if step.cycle < 0 or (step.cycle >= cycles and not shortened):
             raise ScenarioError(f"scenario {name}: timeline[{i}] cycle {step.cycle} is outside "
                                 f"0..{cycles - 1}")
+    testcell = build(CellState, data.get("testcell", {}), f"scenario {name}: [testcell]")
+    for i, state in states_after_steps(testcell, timeline):
+        try:
+            state.validate()
+        except ValueError as exc:
+            raise ScenarioError(f"scenario {name}: timeline[{i}] (cycle "
+                                f"{timeline[i].cycle}): {exc}") from None
     # A run shortened on the command line simply ends before its later steps.
     timeline = tuple(step for step in timeline if step.cycle < cycles)
     sections = {sec: build(cls, data.get(sec, {}), f"scenario {name}: [{sec}]")
@@ -167,7 +184,7 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
         cycles=cycles,
         pace=pace,
         seed=data.get("seed", 0),
-        testcell=build(CellState, data.get("testcell", {}), f"scenario {name}: [testcell]"),
+        testcell=testcell,
         timeline=timeline,
         sections=sections,
     )

@@ -33,6 +33,37 @@ class CellState:
     map_kpa: float = 55.0
     feedback: str = "ion"
 
+    def validate(self) -> None:
+        """What the test cell can command, in the scenario's own keys (ValueError
+        naming the key). The ranges are those of the DBC's signals; whether the
+        engine model covers a speed and load is the plant's to say."""
+        sources = _choices("TestCellCommand", "FeedbackSource")
+        if self.feedback not in sources:
+            raise ValueError(f"feedback {self.feedback!r} is not one of {', '.join(sources)}")
+        for key, value, lo, hi in (
+                ("water", self.water, 0.0, 1.0),
+                ("ppp_ref_deg", self.ppp_ref_deg, *_range("TestCellCommand", "PppReference")),
+                ("rpm", self.rpm, *_range("TestCellOperatingPoint", "SpeedDemand")),
+                ("map_kpa", self.map_kpa,
+                 *_range("TestCellOperatingPoint", "ManifoldPressureDemand"))):
+            if not lo <= value <= hi:  # also False for NaN
+                raise ValueError(f"{key} = {value!r} is outside {lo:g}..{hi:g}")
+
+
+def _signal(message: str, signal: str):
+    from dbc import load_contract
+
+    return load_contract(None).message(message).get_signal_by_name(signal)
+
+
+def _range(message: str, signal: str) -> tuple[float, float]:
+    s = _signal(message, signal)
+    return float(s.minimum), float(s.maximum)
+
+
+def _choices(message: str, signal: str) -> list[str]:
+    return [str(v) for v in _signal(message, signal).choices.values()]
+
 
 @dataclass(frozen=True)
 class Step:

@@ -24,6 +24,17 @@ def run_bad(tmp_path, text):
     ("cycles = 10\n[ecu]\nbanana = 1\n", "unknown key 'banana'"),
     ("cycles = 10\n[host]\ngain = 'high'\n", "gain = 'high' should be float"),
     ("cycles = 10\n[[timeline]]\ncycle = 40\nwater = 1.0\n", "outside 0..9"),
+    # what the test cell would only have failed to send mid-run, now refused at load
+    ("cycles = 10\n[testcell]\nppp_ref_deg = 500.0\n",
+     "[testcell]: ppp_ref_deg = 500.0 is outside -100..100"),
+    ("cycles = 10\n[testcell]\nfeedback = 'bogus'\n", "feedback 'bogus' is not one of ion"),
+    ("cycles = 10\n[[timeline]]\ncycle = 3\nwater = 3.0\n",
+     "timeline[0] (cycle 3): water = 3.0 is outside 0..1"),
+    ("cycles = 10\n[[timeline]]\ncycle = 3\nppp_ref_deg = nan\n", "ppp_ref_deg = nan is outside"),
+    ("cycles = 10\n[[timeline]]\ncycle = 3\nrpm = 99999.0\n", "rpm = 99999.0 is outside"),
+    # ... and a step the engine model does not cover, in the plant's words
+    ("cycles = 10\n[[timeline]]\ncycle = 5\nrpm = 9000.0\n[[timeline]]\ncycle = 3\n"
+     "map_kpa = 60.0\n", "timeline step at cycle 5: engine speed 9000 rpm is outside the model"),
 ])
 def test_bad_scenario_is_one_line_naming_what(tmp_path, text, needle):
     assert needle in run_bad(tmp_path, text)
