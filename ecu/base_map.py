@@ -58,21 +58,33 @@ class BaseMap:
 
     @classmethod
     def load(cls, path: str | Path = "") -> BaseMap:
-        """Read a map; "" reads the one shipped with the package."""
+        """Read a map; "" reads the one shipped with the package. ValueError naming
+        the file for one that cannot be read or is not a spark table."""
         if path:
-            text = Path(path).read_text()
             name = str(path)
+            try:
+                text = Path(path).read_text()
+            except (OSError, UnicodeDecodeError) as exc:
+                why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+                raise ValueError(f"base map {name}: cannot read it ({why})") from None
         else:
             text = resources.files("ecu").joinpath("data", DEFAULT_MAP).read_text()
             name = DEFAULT_MAP
         rows = [r for r in csv.reader(text.splitlines()) if r]
+        for line, r in enumerate(rows[1:], 2):
+            if len(r) != len(rows[0]):
+                raise ValueError(f"base map {name}: line {line} has {len(r) - 1} spark "
+                                 f"value(s) for the header's {len(rows[0]) - 1} speeds")
         try:
             rpm = np.array([float(x) for x in rows[0][1:]])
             map_kpa = np.array([float(r[0]) for r in rows[1:]])
             table = np.array([[float(x) for x in r[1:]] for r in rows[1:]])
         except (ValueError, IndexError) as exc:
             raise ValueError(f"base map {name}: not a spark table ({exc})") from None
-        return cls(rpm, map_kpa, table)
+        try:
+            return cls(rpm, map_kpa, table)
+        except ValueError as exc:  # its checks say "base map: ..."
+            raise ValueError(str(exc).replace("base map:", f"base map {name}:", 1)) from None
 
 
 def _cell(axis: list[float], x: float) -> tuple[int, float]:

@@ -48,3 +48,7 @@ class EcuConfig:
             raise ValueError("ecu: watchdog_cycles must be at least 1")
         if self.lockstep_timeout_s <= 0:
             raise ValueError("ecu: lockstep_timeout_s must be positive")
+        if self.base_map:  # read it now: a bad file is refused before anything starts
+            from ecu.base_map import BaseMap
+
+            BaseMap.load(self.base_map)

@@ -43,6 +43,33 @@ def test_bad_map_file_is_one_clear_error(tmp_path):
         BaseMap.load(p)
 
 
+@pytest.mark.parametrize("content,needle", [
+    (b"map_kpa\\rpm,1000,2000\n40,10\n55,12,14\n", "line 2 has 1 spark value(s) for the "
+                                                   "header's 2 speeds"),
+    (b"map_kpa\\rpm,1000,2000\n40,10,11\n30,12,14\n", "axes must be strictly increasing"),
+    (b"\xff\xfe\x00", "cannot read it"),
+    (None, "cannot read it (No such file or directory)"),
+])
+def test_a_bad_map_is_refused_when_the_scenario_loads_naming_the_file(tmp_path, content,
+                                                                      needle):
+    """The ECU's config reads its map when it is checked, before any node starts: a
+    map that cannot be used is a one-line error (exit 2) naming the file, not a
+    traceback when the ECU node is built."""
+    import subprocess
+    import sys
+
+    m = tmp_path / "map.csv"
+    if content is not None:
+        m.write_bytes(content)
+    (tmp_path / "s.toml").write_text(f"cycles = 5\n[ecu]\nbase_map = {str(m)!r}\n")
+    proc = subprocess.run([sys.executable, "-m", "ionspark", "run", "--scenario",
+                           str(tmp_path / "s.toml"), "--out", str(tmp_path / "out"), "--quiet"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    [line] = proc.stderr.strip().splitlines()
+    assert f"base map {m}: " in line and needle in line
+
+
 def test_calibrated_map_is_mbt_minus_the_margin():
     from dataclasses import replace
 
