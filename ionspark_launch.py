@@ -760,6 +760,8 @@ def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool) 
         "cycles": cycles,
         "engine_cycles": sc.cycles,
         "deadline_misses": ecu.get("deadline_misses"),
+        # the plant's waits for the test cell (lockstep) and steps that came too late
+        "test_cell": {k: plant.get(k) for k in ("step_holds", "step_timeouts", "late_steps")},
         "host_latency_ms_p50": host.get("host_latency_ms_p50"),
         "host_latency_ms_p99": host.get("host_latency_ms_p99"),
         "wall_s": wall_s,  # the whole run: start-up, the loop, the recorder's drain
@@ -873,6 +875,11 @@ def cmd_run(args: argparse.Namespace):
               f"deadline misses {summary['deadline_misses']}, host latency p50/p99 "
               f"{_ms(summary['host_latency_ms_p50'])}/{_ms(summary['host_latency_ms_p99'])} ms;"
               f" results in {out_dir}", file=sys.stderr)
+        waits = summary["test_cell"]
+        if waits.get("step_timeouts") or waits.get("late_steps"):
+            print(f"test cell: {waits['late_steps']} step(s) late, {waits['step_timeouts']} "
+                  f"wait(s) for it timed out ({waits['step_holds']} in all): a change landed "
+                  f"after its cycle", file=sys.stderr)
     if not summary["complete"]:
         why = "; ".join(f"{k}: {v}" for k, v in summary["errors"].items())
         raise UsageError(f"run incomplete ({why or 'the plant did not finish'}); "
