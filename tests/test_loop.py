@@ -44,6 +44,9 @@ def test_water_injection_every_cycle_is_accounted_for(water):
     assert summary["complete"] and summary["cycles"] == 750
     assert np.array_equal(c["cycle"], np.arange(750))  # no gaps, in order
     assert summary["deadline_misses"] == 0
+    # its three timeline steps all arrived in time: no wait timed out, none was late
+    assert summary["test_cell"]["step_timeouts"] == summary["test_cell"]["late_steps"] == 0
+    assert summary["nodes"]["testcell"]["steps_sent"] == 3
     assert summary["faults"]["host"]["total"] == 0
     assert (out / "can.log").stat().st_size > 0
 
