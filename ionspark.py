@@ -40,6 +40,37 @@ def finite_float(text: str) -> float:
     return value
 
 
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def seed_int(text: str) -> int:
+    """argparse type: a random seed (numpy's generators take 0 and up)."""
+    value = _int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} is negative (a seed is 0 or more)")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer of 1 or more."""
+    value = _int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} is not positive")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite float above 0."""
+    value = finite_float(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not positive")
+    return value
+
+
 def jsonable(obj):
     """Replace NaN/inf by None (JSON has no NaN) and numpy scalars by Python ones."""
     if isinstance(obj, dict):
