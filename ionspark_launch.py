@@ -54,7 +54,7 @@ def _import_can():
 
 can = _import_can()
 
-from ionspark import UsageError, finite_float  # noqa: E402
+from ionspark import UsageError, finite_float, positive_float, positive_int, seed_int  # noqa: E402
 
 ROLES = ("recorder", "testcell", "host", "ecu", "plant")  # start order: plant last
 #: [plant] keys that a scenario sets elsewhere (one place for each fact).
@@ -74,7 +74,7 @@ def section_types() -> dict:
 
 def load(args: argparse.Namespace):
     """The scenario with the command line's overrides, as validated node configs."""
-    from pc_host.scenario import ScenarioError, load_scenario, shipped, states_after_steps
+    from pc_host.scenario import ScenarioError, load_scenario, states_after_steps
 
     name = args.scenario or "water-injection"
     overrides = {"cycles": args.cycles, "seed": args.seed, "pace": args.pace,
@@ -83,8 +83,8 @@ def load(args: argparse.Namespace):
                  "host.trim_calibration": getattr(args, "trim_calibration", None)}
     try:
         sc = load_scenario(name, section_types(), overrides, reserved=RESERVED)
-    except ScenarioError as exc:
-        raise UsageError(f"{exc} (shipped scenarios: {', '.join(shipped())})") from None
+    except ScenarioError as exc:  # an unknown name already lists the shipped ones
+        raise UsageError(str(exc)) from None
     cell = sc.testcell
     plant = replace(sc.sections["plant"], cycles=sc.cycles, seed=sc.seed, rpm=cell.rpm,
                     map_kpa=cell.map_kpa, water=cell.water)
@@ -826,14 +826,14 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
                                       "(default: water-injection)")
     g.add_argument("--pace", choices=["lockstep", "realtime"], help="override the scenario's")
     g.add_argument("--cylinders", type=int, help="monitored cylinders 1-4")
-    g.add_argument("--cycles", type=int, help="engine cycles (override)")
+    g.add_argument("--cycles", type=positive_int, help="engine cycles (override)")
     g.add_argument("--rpm", type=finite_float, help="engine speed (override)")
     g.add_argument("--controller", help="host controller (override), e.g. thesis")
     g.add_argument("--gain", type=finite_float, help="controller gain C (override)")
     g.add_argument("--trim-calibration", metavar="FILE",
                    help="adaptive controller: thermal-trim calibration file (default: the "
                         "package's; python -m pc_host.trim_calibration --out FILE makes one)")
-    g.add_argument("--seed", type=int, help="random seed (override)")
+    g.add_argument("--seed", type=seed_int, help="random seed (override)")
     g.add_argument("--out", help="output directory (default: out/<scenario>)")
 
 
@@ -1001,7 +1001,7 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="closed-loop experiment: plant, ECU, host, test cell, recorder")
     add_scenario_options(p)
     add_bus_options(p)
-    p.add_argument("--timeout", type=finite_float, help="give up after this many seconds")
+    p.add_argument("--timeout", type=positive_float, help="give up after this many seconds")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--json", action="store_true", help="print summary.json")

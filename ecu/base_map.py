@@ -36,6 +36,13 @@ class BaseMap:
             raise ValueError("base map: axes must be strictly increasing")
         if not np.all(np.isfinite(self.spark_advance_deg)):
             raise ValueError("base map: table has non-finite values")
+        from ecu.config import dbc_range
+
+        lo, hi = dbc_range("SparkAdvance")  # what the ECU can report, deg BTDC
+        if not np.all((lo <= self.spark_advance_deg) & (self.spark_advance_deg <= hi)):
+            raise ValueError(f"base map: spark advance outside {lo:g}..{hi:g} deg BTDC "
+                             f"(max {np.max(self.spark_advance_deg):g}, "
+                             f"min {np.min(self.spark_advance_deg):g})")
         # Python floats for the per-cycle lookup
         object.__setattr__(self, "_axes", (self.map_kpa.astype(float).tolist(),
                                            self.rpm.astype(float).tolist()))

@@ -5,6 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
+def dbc_range(signal: str) -> tuple[float, float]:
+    """The range of an ``EcuSpark`` signal in the DBC, deg (what the ECU can report)."""
+    from dbc import load_contract
+
+    s = load_contract(None).message("EcuSpark").get_signal_by_name(signal)
+    return float(s.minimum), float(s.maximum)
+
+
 @dataclass(frozen=True)
 class EcuConfig:
     """Spark actuation limits, the closed-loop switch and the watchdog.
@@ -38,6 +46,18 @@ class EcuConfig:
     heartbeat_period_s: float = 0.1
 
     def validate(self) -> None:
+        # what EcuSpark can carry is the outer bound of every limit (the DBC's ranges)
+        spark_lo, spark_hi = dbc_range("SparkAdvance")
+        corr_lo, corr_hi = dbc_range("Correction")
+        for key, value, lo, hi in (
+                ("spark_min_deg", self.spark_min_deg, spark_lo, spark_hi),
+                ("spark_max_deg", self.spark_max_deg, spark_lo, spark_hi),
+                ("correction_min_deg", self.correction_min_deg, corr_lo, corr_hi),
+                ("correction_max_deg", self.correction_max_deg, corr_lo, corr_hi),
+                ("base_offset_deg", self.base_offset_deg, corr_lo, corr_hi),
+                ("rate_limit_deg", self.rate_limit_deg, 0.0, spark_hi - spark_lo)):
+            if not lo <= value <= hi:  # also False for NaN
+                raise ValueError(f"ecu: {key} = {value!r} is outside {lo:g}..{hi:g} deg")
         if self.correction_min_deg > self.correction_max_deg:
             raise ValueError("ecu: correction_min_deg is above correction_max_deg")
         if self.spark_min_deg > self.spark_max_deg:

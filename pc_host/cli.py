@@ -16,7 +16,7 @@ import math
 import sys
 import time
 
-from ionspark import UsageError, finite_float
+from ionspark import UsageError, finite_float, seed_int
 
 # Help texts only: the estimators and the study are imported when a command
 # runs, so that registering the commands costs every ionspark command nothing
@@ -219,7 +219,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the estimates and figures as JSON")
     g = p.add_argument_group("--make-example")
     g.add_argument("--cycles", type=int, default=200, help="rows (default 200)")
-    g.add_argument("--seed", type=int, default=1, help="seed of the plant's variation")
+    g.add_argument("--seed", type=seed_int, default=1, help="seed of the plant's variation")
     g.add_argument("--cylinders", type=int, default=1, help="cylinders firing in turn")
     g.add_argument("--misfire-every", type=int, default=0,
                    help="every K-th cycle of a cylinder misfires (0: none)")
@@ -241,7 +241,7 @@ def register(sub) -> None:
     p.add_argument("--every", action="append", type=_every, metavar="METHOD=K",
                    help="estimate every K-th cycle of each point with METHOD "
                         "(default lsq3=3: 20 ms per fit)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=seed_int, default=1)
     p.add_argument("--plot", metavar="DIR", help="write estimator_*.png figures to DIR")
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")

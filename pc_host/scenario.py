@@ -16,6 +16,7 @@ scenarios live in ``pc_host/scenarios``.
 
 from __future__ import annotations
 
+import math
 import tomllib
 import types
 import typing
@@ -56,7 +57,11 @@ def _read(name_or_path: str) -> tuple[str, dict]:
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ScenarioError(f"scenario file {name_or_path} does not exist")
-        text, name = path.read_text(), path.stem
+        try:
+            text, name = path.read_text(encoding="utf-8"), path.stem
+        except (OSError, UnicodeDecodeError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+            raise ScenarioError(f"scenario file {name_or_path}: cannot read it ({why})") from None
     else:
         res = resources.files("pc_host").joinpath("scenarios", f"{name_or_path}.toml")
         if not res.is_file():
@@ -96,6 +101,12 @@ def build(cls, values: dict, where: str):
         if not ok:
             names = "/".join(t.__name__ for t in allowed[key])
             raise ScenarioError(f"{where}: {key} = {value!r} should be {names}")
+        # two rules for every section, so no config can forget them: numbers are
+        # finite, and a duration (a key ending in _s) is positive
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ScenarioError(f"{where}: {key} = {value!r} is not a finite number")
+        if key.endswith("_s") and isinstance(value, int | float) and not value > 0:
+            raise ScenarioError(f"{where}: {key} = {value!r} must be positive (a duration, s)")
     required = [f.name for f in fields(cls)
                 if f.default is MISSING and f.default_factory is MISSING and f.name not in values]
     if required:
@@ -157,6 +168,9 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
     cycles = data.get("cycles", 200)
     if not 1 <= cycles <= 1_000_000:
         raise ScenarioError(f"scenario {name}: cycles must be within 1..1000000")
+    if data.get("seed", 0) < 0:
+        raise ScenarioError(f"scenario {name}: seed = {data['seed']} is negative "
+                            f"(a seed is 0 or more)")
     timeline_raw = data.get("timeline", [])
     if not isinstance(timeline_raw, list):
         raise ScenarioError(f"scenario {name}: timeline must be an array of tables")

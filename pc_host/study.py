@@ -490,8 +490,9 @@ def print_table(res: dict) -> None:
 def cmd_study(args: argparse.Namespace):
     cfg = config_from_args(args)
     grid = cfg.grid()
-    print(f"study efficiency: {len(grid)} conditions x {cfg.warmup + cfg.cycles} cycles "
-          f"({cfg.controller})", file=sys.stderr)
+    if not args.quiet:
+        print(f"study efficiency: {len(grid)} conditions x {cfg.warmup + cfg.cycles} cycles "
+              f"({cfg.controller})", file=sys.stderr)
     res = efficiency(cfg, progress=None if args.quiet else
                      lambda line: print(line, file=sys.stderr, flush=True))
     if not args.json:
@@ -506,6 +507,8 @@ def cmd_study(args: argparse.Namespace):
 
 def register(kinds) -> None:
     """Add ``efficiency`` to the kinds of ``ionspark study`` (built by ``ionspark``)."""
+    from ionspark import seed_int
+
     p = kinds.add_parser("efficiency", help="the closed loop's work under disturbances "
                                             "against MBT and the open loop")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -521,7 +524,7 @@ def register(kinds) -> None:
     p.add_argument("--map-kpa", type=_finite, help="manifold pressure (default 55)")
     p.add_argument("--cycles", type=int, help="cycles averaged per condition (default 500)")
     p.add_argument("--warmup", type=int, help="cycles before averaging (default 100)")
-    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_int, help="random seed (default 0)")
     p.add_argument("--water", type=_floats, help="water levels, e.g. 0,1")
     p.add_argument("--burn", type=_floats, help="burn-angle scale factors, e.g. 0.85,1,1.15")
     p.add_argument("--c1", type=_floats, help="heat-transfer C1 scale factors, e.g. 0.5,1,2")

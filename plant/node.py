@@ -84,6 +84,13 @@ class PlantNodeConfig:
             raise ValueError("plant: misfire_probability must be within [0, 1)")
         if not 0.0 <= self.cylinder_spread <= 0.3:
             raise ValueError("plant: cylinder_spread must be within 0..0.3")
+        if self.seed < 0:
+            raise ValueError("plant: seed must be 0 or more")
+        from plant.params import PRESETS
+
+        if self.preset not in PRESETS:
+            raise ValueError(f"plant: unknown preset {self.preset!r} "
+                             f"(known: {', '.join(PRESETS)})")
         from plant.engine import check_inputs
 
         check_inputs(self.rpm, self.map_kpa, None)

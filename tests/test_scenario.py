@@ -30,7 +30,18 @@ def run_bad(tmp_path, text):
     ("cycles = 10\n[testcell]\nfeedback = 'bogus'\n", "feedback 'bogus' is not one of ion"),
     ("cycles = 10\n[[timeline]]\ncycle = 3\nwater = 3.0\n",
      "timeline[0] (cycle 3): water = 3.0 is outside 0..1"),
-    ("cycles = 10\n[[timeline]]\ncycle = 3\nppp_ref_deg = nan\n", "ppp_ref_deg = nan is outside"),
+    ("cycles = 10\n[[timeline]]\ncycle = 3\nppp_ref_deg = nan\n",
+     "ppp_ref_deg = nan is not a finite number"),
+    # every section: numbers finite, durations positive
+    ("cycles = 10\n[ecu]\nrate_limit_deg = nan\n", "[ecu]: rate_limit_deg = nan is not a finite"),
+    ("cycles = 10\n[plant]\nspark_timeout_s = -1.0\n", "spark_timeout_s = -1.0 must be positive"),
+    ("cycles = 10\n[host]\nbuffer_timeout_s = 0.0\n", "buffer_timeout_s = 0.0 must be positive"),
+    ("cycles = 10\n[ecu]\nheartbeat_period_s = 0.0\n", "heartbeat_period_s = 0.0 must be"),
+    # the ECU's limits within what EcuSpark carries
+    ("cycles = 10\n[ecu]\nbase_offset_deg = 1e300\n", "base_offset_deg = 1e+300 is outside"),
+    ("cycles = 10\n[ecu]\nspark_max_deg = 70.0\n", "spark_max_deg = 70.0 is outside -20..60"),
+    ("cycles = 10\nseed = -1\n", "seed = -1 is negative"),
+    ("cycles = 10\n[plant]\npreset = 'nope'\n", "unknown preset 'nope'"),
     ("cycles = 10\n[[timeline]]\ncycle = 3\nrpm = 99999.0\n", "rpm = 99999.0 is outside"),
     # ... and a step the engine model does not cover, in the plant's words
     ("cycles = 10\n[[timeline]]\ncycle = 5\nrpm = 9000.0\n[[timeline]]\ncycle = 3\n"
@@ -38,3 +49,14 @@ def run_bad(tmp_path, text):
 ])
 def test_bad_scenario_is_one_line_naming_what(tmp_path, text, needle):
     assert needle in run_bad(tmp_path, text)
+
+
+def test_a_scenario_file_that_is_not_text_is_one_line(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_bytes(b"cycles = 10\n\xff\xfe\n")
+    proc = subprocess.run([sys.executable, "-m", "ionspark", "run", "--scenario", str(f),
+                           "--out", str(tmp_path / "out"), "--quiet"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    [line] = proc.stderr.strip().splitlines()
+    assert f"scenario file {f}: cannot read it" in line and "utf-8" in line
