@@ -282,16 +282,11 @@ class HostNode(NodeBase):
 
     def _check_reference_report(self) -> dict[str, tuple[float, float]]:
         """The DBC's ranges of HostReference's values (what is sent is clamped
-        to them: it is a report, not a command), after checking that the
-        controller's trim fits in its signal."""
+        to them: it is a report, not a command; a calibration's max_trim_deg is
+        checked against ReferenceTrim's when it is read)."""
         msg = self.rx.contract.message("HostReference")
-        limits = {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals
-                  if s.name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
-        cal = getattr(self.controller, "calibration", None)
-        if cal is not None and cal.max_trim_deg > limits["ReferenceTrim"][1]:
-            raise ValueError(f"host: thermal trim max_trim_deg {cal.max_trim_deg:g} exceeds "
-                             f"HostReference.ReferenceTrim's {limits['ReferenceTrim'][1]:g}")
-        return limits
+        return {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals
+                if s.name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
 
     def _reference_report(self, cyc: _Cycle) -> list:
         """``HostReference``: what the controller held this cycle's PPP to

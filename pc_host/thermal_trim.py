@@ -33,7 +33,7 @@ on ``d_bar``, as a test-cell calibration would. They are data here
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 
 import numpy as np
 
@@ -142,6 +142,18 @@ class TrimPoint:
 
 
 _POINT_FIELDS = tuple(f.name for f in fields(TrimPoint))
+MAX_WINDOW = 100_000  # learning cycles: hours of running, and a ring buffer of that size
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _reference_trim_max() -> float:
+    from dbc import load_contract
+
+    sig = load_contract(None).message("HostReference").get_signal_by_name("ReferenceTrim")
+    return float(sig.maximum)
 
 
 @dataclass(frozen=True)
@@ -172,9 +184,14 @@ class TrimCalibration:
             raise ValueError("thermal trim: axes, tolerances and max_trim_deg must be finite")
         if not (self.rpm_tol > 0.0 and self.map_tol_kpa > 0.0 and self.max_trim_deg > 0.0):
             raise ValueError("thermal trim: tolerances and max_trim_deg must be positive")
-        if not (isinstance(self.window, int) and isinstance(self.min_cycles, int)
-                and self.window >= self.min_cycles >= 1):
-            raise ValueError("thermal trim: need integers window >= min_cycles >= 1")
+        if not (_is_int(self.window) and _is_int(self.min_cycles)
+                and MAX_WINDOW >= self.window >= self.min_cycles >= 1):
+            raise ValueError(f"thermal trim: need integers {MAX_WINDOW} >= window >= "
+                             f"min_cycles >= 1")
+        trim_hi = _reference_trim_max()
+        if self.max_trim_deg > trim_hi:  # the host reports the trim in HostReference
+            raise ValueError(f"thermal trim: max_trim_deg {self.max_trim_deg:g} exceeds "
+                             f"HostReference.ReferenceTrim's {trim_hi:g}")
         if (len(self.points) != len(self.map_kpa)
                 or any(len(row) != len(self.rpm) for row in self.points)):
             raise ValueError("thermal trim: points do not match the speed x load axes")
@@ -207,14 +224,34 @@ class TrimCalibration:
 
     @classmethod
     def from_json(cls, data: dict) -> TrimCalibration:
+        if not isinstance(data, dict):
+            raise ValueError("thermal trim calibration: not a JSON object")
+        missing = [k for k in ("rpm", "map_kpa", "points") if k not in data]
+        if missing:
+            raise ValueError(f"thermal trim calibration: missing {', '.join(missing)}")
+        for key in ("rpm", "map_kpa", "points"):
+            if not isinstance(data[key], list | tuple):
+                raise ValueError(f"thermal trim calibration: {key} must be a list")
+        rows = data["points"]
+        if not all(isinstance(r, list | tuple) and all(isinstance(p, dict) for p in r)
+                   for r in rows):
+            raise ValueError("thermal trim calibration: points must be rows (lists) of "
+                             "objects, one per speed")
+        required = [f.name for f in fields(TrimPoint) if f.default is MISSING]
+        for j, row in enumerate(rows):
+            for i, p in enumerate(row):
+                lacks = [k for k in required if k not in p]
+                if lacks:
+                    raise ValueError(f"thermal trim calibration: point [{j}][{i}] lacks "
+                                     f"{', '.join(lacks)}")
         try:
             points = tuple(tuple(TrimPoint(**{k: p[k] for k in _POINT_FIELDS if k in p})
-                                 for p in row) for row in data["points"])
+                                 for p in row) for row in rows)
             return cls(rpm=tuple(map(float, data["rpm"])),
                        map_kpa=tuple(map(float, data["map_kpa"])), points=points,
                        **{k: data[k] for k in ("rpm_tol", "map_tol_kpa", "window",
                                                "min_cycles", "max_trim_deg") if k in data})
-        except (KeyError, TypeError, ValueError) as exc:
+        except (TypeError, ValueError) as exc:
             raise ValueError(f"thermal trim calibration: {exc}") from None
 
 
@@ -313,8 +350,11 @@ def load(path=None) -> TrimCalibration:
             with open(path) as f:
                 text = f.read()
         return TrimCalibration.from_json(json.loads(text))
+    except RecursionError:  # json nests arbitrarily deep
+        raise ValueError(f"thermal trim calibration {where}: nested too deep") from None
     except (OSError, ValueError) as exc:
-        raise ValueError(f"thermal trim calibration {where}: {exc}") from None
+        why = str(exc).removeprefix("thermal trim calibration: ")
+        raise ValueError(f"thermal trim calibration {where}: {why}") from None
 
 
 DEFAULT = load()

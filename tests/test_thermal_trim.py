@@ -141,7 +141,7 @@ def test_calibration_is_bilinear_between_its_points_and_round_trips_as_json():
 
 
 @pytest.mark.parametrize("spoil, message", [
-    (lambda d: d["points"][0][0].pop("gain_deg"), "'gain_deg'"),
+    (lambda d: d["points"][0][0].pop("gain_deg"), r"point \[0\]\[0\] lacks gain_deg"),
     (lambda d: d["points"][0][0].update(gain_deg=[1.0, float("nan")]), "gain_deg must be 2 finite"),
     (lambda d: d["points"][0][0].update(f0=[1.0]), "f0 must be 2 finite"),
     (lambda d: d["points"][0][0].update(noise_cycles=-1.0), "noise_cycles"),
@@ -151,6 +151,13 @@ def test_calibration_is_bilinear_between_its_points_and_round_trips_as_json():
     (lambda d: d.update(window=10, min_cycles=20), "window"),
     (lambda d: d.update(window=400.5), "integers"),
     (lambda d: d.update(max_trim_deg=float("nan")), "finite"),
+    (lambda d: d.update(max_trim_deg=1e6), "exceeds HostReference.ReferenceTrim"),
+    (lambda d: d.update(window=True), "integers"),  # a bool is not a count
+    (lambda d: d.update(window=10**12), "integers 100000 >= window"),
+    (lambda d: d.update(rpm="1234"), "rpm must be a list"),  # not the axis (1, 2, 3, 4)
+    (lambda d: d.pop("points"), "missing points"),
+    (lambda d: d.update(points={"a": 1}), "points must be a list"),
+    (lambda d: d.update(points=[[1, 2]]), "points must be rows"),
 ])
 def test_bad_calibration_records_are_refused_with_what_is_wrong(spoil, message):
     data = DEFAULT.to_json()
@@ -196,14 +203,24 @@ def test_adaptive_is_mapped_until_it_has_learnt_and_keeps_one_trim_per_cylinder(
 def test_a_trim_file_is_for_the_adaptive_controller_and_fits_the_dbc(tmp_path):
     import json
 
-    from pc_host.node import HostConfig, HostNode
+    from pc_host.node import HostConfig
 
     path = tmp_path / "wide.json"
     path.write_text(json.dumps({**DEFAULT.to_json(), "max_trim_deg": 30.0}))
     with pytest.raises(ValueError, match="for the adaptive controller"):
         HostConfig(controller="mapped", trim_calibration=str(path)).validate()
+    # refused when the scenario is checked, before any node is built
     with pytest.raises(ValueError, match="exceeds HostReference.ReferenceTrim"):
-        HostNode(HostConfig(controller="adaptive", trim_calibration=str(path)))
+        HostConfig(controller="adaptive", trim_calibration=str(path)).validate()
+
+
+def test_a_calibration_file_nested_too_deep_is_one_line(tmp_path):
+    from pc_host.thermal_trim import load
+
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000)
+    with pytest.raises(ValueError, match="nested too deep"):
+        load(path)
 
 
 def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
@@ -296,7 +313,7 @@ def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_pa
 
     bad = tmp_path / "bad.json"
     bad.write_text('{"rpm": [1500.0], "map_kpa": [55.0], "points": [[{"ppp0_deg": 16}]]}')
-    for path, what in ((bad, "'f0'"), (tmp_path / "none.json", "No such file")):
+    for path, what in ((bad, "lacks f0"), (tmp_path / "none.json", "No such file")):
         capsys.readouterr()
         assert ionspark.main([*argv, "--trim-calibration", str(path)]) == 2
         err = capsys.readouterr().err.strip()
