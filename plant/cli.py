@@ -13,10 +13,57 @@ from pathlib import Path
 
 import numpy as np
 
-from ionspark import UsageError, finite_float
-from plant.engine import Cycle, EngineConfig, check_inputs, mbt, run_cycle, sweep
+from ionspark import UsageError, finite_float, seed_int
+from plant.combustion import MIN_BURN_ANGLE_DEG
+from plant.engine import (
+    Cycle,
+    EngineConfig,
+    ModelDiverged,
+    ModelRangeError,
+    check_finite,
+    check_inputs,
+    mbt,
+    run_cycle,
+    sweep,
+)
 from plant.measurement import SampledChannels, measure_cycle
 from plant.params import PRESETS, override
+
+# The range of each model option: the presets' values (plant/params.py) lie well
+# inside, and beyond it the single-zone model is no longer an engine or its
+# fixed-step solver diverges (C1 1e9, Q_in 1e9 or a 100 deg step give NaN
+# pressures). (low, high, unit, low end excluded)
+OPTION_RANGES: dict[str, tuple[float, float, str, bool]] = {
+    # burn angles: the CCV draw's floor up to a burn as long as the compression
+    "--dtd": (MIN_BURN_ANGLE_DEG, 90.0, "deg", False),
+    "--dtb": (MIN_BURN_ANGLE_DEG, 90.0, "deg", False),
+    # heat transfer and crevices: 10x (C1, C2) and 20x (V_cr) the presets' 1, 0.5, 0.5 %
+    "--c1": (0.0, 10.0, "", False),
+    "--c2": (0.0, 5.0, "", False),
+    "--vcr-pct": (0.0, 10.0, "%", False),
+    # 3x the presets' 600 J at their 50 kPa; it scales with MAP up to 110 kPa
+    "--qin": (0.0, 1800.0, "J", True),
+    "--t-ivc": (250.0, 600.0, "K", False),
+    "--t-wall": (300.0, 700.0, "K", False),
+    # the presets' 1 deg passed the convergence test; 0.05 deg is ~7000 steps a cycle
+    "--solver-step": (0.05, 2.0, "deg", False),
+}
+
+
+def _range_help(option: str, text: str) -> str:
+    lo, hi, unit, _ = OPTION_RANGES[option]
+    return f"{text} ({lo:g}-{hi:g}{' ' + unit if unit else ''})".replace("%", "%%")
+
+
+def check_option_ranges(values: dict[str, float | None]) -> None:
+    """Refuse a model option outside :data:`OPTION_RANGES`, in one line."""
+    for name, value in values.items():
+        if value is None:
+            continue
+        lo, hi, unit, open_low = OPTION_RANGES[name]
+        if not (lo < value if open_low else lo <= value) or value > hi:
+            raise UsageError(f"{name} {value:g} is outside the model's range {lo:g}-{hi:g}"
+                             f"{' ' + unit if unit else ''}{f' ({lo:g} excluded)' * open_low}")
 
 
 def add_engine_options(p: argparse.ArgumentParser) -> None:
@@ -24,19 +71,26 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--preset", default="table3", help=f"parameter preset ({', '.join(PRESETS)})")
     g.add_argument("--rpm", type=finite_float, help="engine speed, rpm")
     g.add_argument("--map-kpa", type=finite_float, help="manifold pressure, kPa")
-    g.add_argument("--dtd", type=finite_float, help="flame-development angle, deg (fixes burn)")
-    g.add_argument("--dtb", type=finite_float, help="rapid-burn angle, deg (fixes burn)")
+    g.add_argument("--dtd", type=finite_float,
+                   help=_range_help("--dtd", "flame-development angle (fixes burn)"))
+    g.add_argument("--dtb", type=finite_float,
+                   help=_range_help("--dtb", "rapid-burn angle (fixes burn)"))
     g.add_argument("--burn-model", choices=["fixed", "eq5"], help="burn angles fixed or eq. 5")
-    g.add_argument("--c1", type=finite_float, help="Woschni heat-transfer scale C1")
-    g.add_argument("--c2", type=finite_float, help="Woschni combustion term C2")
-    g.add_argument("--vcr-pct", type=finite_float, help="crevice volume, %% of clearance volume")
-    g.add_argument("--qin", type=finite_float, help="input energy Q_in at the preset's load, J")
-    g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K")
-    g.add_argument("--t-ivc", type=finite_float, help="charge temperature at IVC, K")
-    g.add_argument("--t-wall", type=finite_float, help="wall temperature, K")
+    g.add_argument("--c1", type=finite_float,
+                   help=_range_help("--c1", "Woschni heat-transfer scale C1"))
+    g.add_argument("--c2", type=finite_float,
+                   help=_range_help("--c2", "Woschni combustion term C2"))
+    g.add_argument("--vcr-pct", type=finite_float,
+                   help=_range_help("--vcr-pct", "crevice volume as % of the clearance volume"))
+    g.add_argument("--qin", type=finite_float,
+                   help=_range_help("--qin", "input energy Q_in at the preset's load"))
+    g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
+    g.add_argument("--t-ivc", type=finite_float,
+                   help=_range_help("--t-ivc", "charge temperature at IVC"))
+    g.add_argument("--t-wall", type=finite_float, help=_range_help("--t-wall", "wall temperature"))
     g.add_argument("--water", type=finite_float, help="water injection / humidity level 0..1")
-    g.add_argument("--solver-step", type=finite_float, help="RK4 step, deg")
-
+    g.add_argument("--solver-step", type=finite_float,
+                   help=_range_help("--solver-step", "RK4 step"))
 
 def config_from_args(args: argparse.Namespace) -> EngineConfig:
     """Preset + command-line overrides, validated against the model's range."""
@@ -44,14 +98,9 @@ def config_from_args(args: argparse.Namespace) -> EngineConfig:
         raise UsageError(f"unknown preset {args.preset!r} (known: {', '.join(PRESETS)})")
     cfg = EngineConfig.from_preset(args.preset).with_operating_point(args.rpm, args.map_kpa)
     vcr = None if args.vcr_pct is None else args.vcr_pct / 100.0
-    positive = {"--dtd": args.dtd, "--dtb": args.dtb, "--qin": args.qin,
-                "--t-ivc": args.t_ivc, "--t-wall": args.t_wall, "--solver-step": args.solver_step}
-    for name, value in positive.items():
-        if value is not None and value <= 0.0:
-            raise UsageError(f"{name} must be positive, got {value:g}")
-    for name, value in {"--c1": args.c1, "--c2": args.c2, "--vcr-pct": args.vcr_pct}.items():
-        if value is not None and value < 0.0:
-            raise UsageError(f"{name} must not be negative, got {value:g}")
+    check_option_ranges({"--dtd": args.dtd, "--dtb": args.dtb, "--c1": args.c1, "--c2": args.c2,
+                         "--vcr-pct": args.vcr_pct, "--qin": args.qin, "--t-ivc": args.t_ivc,
+                         "--t-wall": args.t_wall, "--solver-step": args.solver_step})
     if args.gamma300 is not None and not 1.1 <= args.gamma300 <= 1.45:
         raise UsageError(f"--gamma300 {args.gamma300:g} is outside 1.1-1.45")
     if args.water is not None and not 0.0 <= args.water <= 1.0:
@@ -79,34 +128,86 @@ def _check_sa(cfg: EngineConfig, sa: float) -> None:
         raise UsageError(str(exc)) from None
 
 
+def _given(args: argparse.Namespace) -> str:
+    """The model options on the command line, for a message about the model's failure."""
+    names = [*OPTION_RANGES, "--gamma300", "--water", "--rpm", "--map-kpa"]
+    values = {n: getattr(args, n[2:].replace("-", "_"), None) for n in names}
+    given = [f"{n} {v:g}" for n, v in values.items() if v is not None]
+    return ", ".join(given) or f"preset {args.preset}"
+
+
+def _diverged(args: argparse.Namespace, exc: ModelDiverged) -> UsageError:
+    return UsageError(f"the model diverged at these parameters: {_given(args)} ({exc})")
+
+
+def _check_plot(option: str, path: str | None) -> None:
+    """Refuse an unusable image name before the simulation, not after it."""
+    if path is None:
+        return
+    from plant.figure_io import check_figure_path
+
+    try:
+        check_figure_path(path)
+    except ValueError as exc:
+        raise UsageError(f"{option} {exc}") from None
+    parent = Path(path).parent
+    if not parent.is_dir():
+        raise UsageError(f"{option} {path}: no directory {parent}")
+
+
+def cycle_csv_paths(path: str) -> tuple[Path, Path]:
+    """The two files of ``--csv PATH``: the trace and ``<stem>_daq<suffix>``, checked
+    together, so that a bad second name does not leave the first file alone."""
+    trace_path = Path(path)
+    daq_path = trace_path.with_name(trace_path.stem + "_daq" + (trace_path.suffix or ".csv"))
+    for target in (trace_path, daq_path):
+        if target.is_dir():
+            raise UsageError(f"--csv {path}: {target} is a directory")
+        parent = target.parent
+        if not parent.is_dir():
+            raise UsageError(f"--csv {path}: no directory {parent}")
+    return trace_path, daq_path
+
+
 def write_cycle_csv(path: str, cycle: Cycle, channels: SampledChannels) -> Path:
     """The crank-angle trace to ``path`` and the DAQ samples to ``<stem>_daq.csv``.
 
-    Returns the path of the DAQ file. Written to a temporary name first, so a
-    failure never leaves a half file under the real name.
+    Returns the path of the DAQ file. Both are written to temporary names first
+    and renamed only when both are whole, so a failure never leaves a half file,
+    half of the pair or a temporary file; its message names the user's path.
     """
+    trace_path, daq_path = cycle_csv_paths(path)
     tr = cycle.trace
-    trace_path = Path(path)
-    daq_path = trace_path.with_name(trace_path.stem + "_daq" + (trace_path.suffix or ".csv"))
-    rows = zip(tr.theta_deg, tr.pressure_pa, tr.motored_pressure_pa, tr.temperature_k, tr.xb,
-               strict=True)
-    _write_rows(trace_path, ["crank_angle_deg", "pressure_pa", "motored_pressure_pa",
-                             "temperature_k", "mass_fraction_burned"], rows)
-    rows = zip(channels.theta_deg, channels.ion_current_ua, channels.ion_counts,
-               channels.pressure_measured_pa, channels.pressure_counts, strict=True)
-    _write_rows(daq_path, ["crank_angle_deg", "ion_current_ua", "ion_counts",
-                           "pressure_measured_pa", "pressure_counts"], rows)
+    trace_rows = zip(tr.theta_deg, tr.pressure_pa, tr.motored_pressure_pa, tr.temperature_k,
+                     tr.xb, strict=True)
+    daq_rows = zip(channels.theta_deg, channels.ion_current_ua, channels.ion_counts,
+                   channels.pressure_measured_pa, channels.pressure_counts, strict=True)
+    files = [(trace_path, ["crank_angle_deg", "pressure_pa", "motored_pressure_pa",
+                           "temperature_k", "mass_fraction_burned"], trace_rows),
+             (daq_path, ["crank_angle_deg", "ion_current_ua", "ion_counts",
+                         "pressure_measured_pa", "pressure_counts"], daq_rows)]
+    temps = [target.with_name(f".{target.name}.partial") for target, _, _ in files]
+    k = 0  # the file an OSError is about, for the message
+    try:
+        for k, (_, header, rows) in enumerate(files):
+            _write_rows(temps[k], header, rows)
+        for k, (target, _, _) in enumerate(files):
+            temps[k].replace(target)
+    except OSError as exc:
+        raise UsageError(f"--csv {path}: cannot write {files[k][0]}: "
+                         f"{exc.strerror or type(exc).__name__}") from None
+    finally:
+        for tmp in temps:
+            tmp.unlink(missing_ok=True)
     return daq_path
 
 
 def _write_rows(path: Path, header: list[str], rows) -> None:
-    tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "w", newline="") as f:
+    with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(header)
         for row in rows:
             w.writerow([f"{v:.6g}" if isinstance(v, float) else int(v) for v in row])
-    tmp.replace(path)
 
 
 CYCLE_KEYS = ("ppp_deg", "mfb10_deg", "mfb45_deg", "mfb50_deg", "mfb85_deg", "pr50_deg",
@@ -122,8 +223,15 @@ def cmd_cycle(args: argparse.Namespace):
         raise UsageError("give --sa DEG (spark advance, deg BTDC) or --motored")
     if sa is not None:
         _check_sa(cfg, sa)
+    if args.csv:
+        cycle_csv_paths(args.csv)
+    _check_plot("--plot", args.plot)
     rng = np.random.default_rng(args.seed)
     cycle = run_cycle(cfg, sa, rng)
+    try:
+        check_finite(cycle.trace, sa)  # before the DAQ, which cannot sample NaN
+    except ModelDiverged as exc:
+        raise _diverged(args, exc) from None
     channels = measure_cycle(cycle, rng)
     if args.csv:
         write_cycle_csv(args.csv, cycle, channels)
@@ -155,7 +263,11 @@ def cmd_sweep(args: argparse.Namespace):
         raise UsageError(f"{len(sas)} sweep points is too many (at most 2000)")
     for sa in (lo, hi):
         _check_sa(cfg, sa)
-    results = sweep(cfg, sas)
+    _check_plot("--plot", args.plot)
+    try:
+        results = sweep(cfg, sas)
+    except ModelDiverged as exc:
+        raise _diverged(args, exc) from None
     points = [{k: getattr(r, k) for k in SWEEP_KEYS} for r in results]
     if args.plot:
         from plant.plots import plot_sweep
@@ -170,7 +282,12 @@ def cmd_sweep(args: argparse.Namespace):
 
 def cmd_mbt(args: argparse.Namespace):
     cfg = config_from_args(args)
-    r = mbt(cfg)
+    try:
+        r = mbt(cfg)
+    except ModelDiverged as exc:
+        raise _diverged(args, exc) from None
+    except ModelRangeError as exc:  # e.g. MBT beyond the search range
+        raise UsageError(str(exc)) from None
     out = {"spark_advance_deg": r.spark_advance_deg, "ppp_deg": r.ppp_deg,
            "mfb45_deg": r.mfb45_deg, "mfb50_deg": r.mfb50_deg, "work_j": r.work_j,
            "dtd_deg": r.dtd_deg, "dtb_deg": r.dtb_deg, "torque_nm": r.torque_nm}
@@ -185,7 +302,7 @@ def register(sub) -> None:
     add_engine_options(p)
     p.add_argument("--sa", type=finite_float, help="spark advance, deg BTDC")
     p.add_argument("--motored", action="store_true", help="no spark: motored / misfire cycle")
-    p.add_argument("--seed", type=int, default=0, help="seed of the cycle-to-cycle variation")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the cycle-to-cycle variation")
     p.add_argument("--no-ccv", action="store_true", help="mean burn angles, no CCV")
     p.add_argument("--json", action="store_true", help="print the descriptors as JSON")
     p.add_argument("--csv", help="write the crank-angle trace (and FILE_daq.csv, the DAQ samples)")

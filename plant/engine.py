@@ -115,6 +115,25 @@ def check_inputs(rpm: float, map_kpa: float, spark_advance_deg: float | None) ->
             f"({LIMITS.sa_min_deg:g} to {LIMITS.sa_max_deg:g} deg BTDC)")
 
 
+class ModelRangeError(ValueError):
+    """The model has no usable answer at these parameters (one-line message)."""
+
+
+class ModelDiverged(ModelRangeError):
+    """The solver's pressure or temperature trace is not finite and positive."""
+
+
+def check_finite(trace: CycleTrace, spark_advance_deg: float | None) -> None:
+    """Refuse a cycle whose pressure or temperature left the positive finite numbers:
+    the fixed-step solver diverged (e.g. at a heat-transfer scale of 1e9)."""
+    p, t = trace.pressure_pa, trace.temperature_k
+    if np.all(np.isfinite(p) & (p > 0.0)) and np.all(np.isfinite(t) & (t > 0.0)):
+        return
+    at = "without spark" if spark_advance_deg is None else (
+        f"at spark advance {spark_advance_deg:g} deg BTDC")
+    raise ModelDiverged(f"non-finite pressure/temperature {at}")
+
+
 @dataclass(frozen=True)
 class Cycle:
     trace: CycleTrace
@@ -177,9 +196,15 @@ def run_cycle(
 
 
 def sweep(config: EngineConfig, spark_advances_deg) -> list[CycleResult]:
-    """Deterministic spark sweep (no CCV): one result per spark advance."""
-    return [run_cycle(config, float(sa), step_deg=MBT_STEP_DEG).result
-            for sa in spark_advances_deg]
+    """Deterministic spark sweep (no CCV): one result per spark advance.
+
+    A cycle the solver could not follow is a :class:`ModelRangeError`, not NaN rows."""
+    results = []
+    for sa in spark_advances_deg:
+        cycle = run_cycle(config, float(sa), step_deg=MBT_STEP_DEG)
+        check_finite(cycle.trace, float(sa))
+        results.append(cycle.result)
+    return results
 
 
 def maximise_over_ignition(objective, tol_deg: float = MBT_TOL_DEG) -> float:
@@ -200,7 +225,14 @@ def maximise_over_ignition(objective, tol_deg: float = MBT_TOL_DEG) -> float:
     # bracket here never straddles 0 by more than 10 deg, so an absolute bound
     # is kept by giving a tolerance relative to the bracket position.
     scale = max(abs(a), abs(c), 1.0)
-    return float(optimize.golden(neg, brack=(a, grid[k], c), tol=tol_deg / (2.0 * scale)))
+    try:
+        return float(optimize.golden(neg, brack=(a, grid[k], c), tol=tol_deg / (2.0 * scale)))
+    except ModelRangeError:  # the objective's own complaint (a diverged cycle) stands
+        raise
+    except ValueError:  # the grid's best is on its edge: the maximum lies outside
+        raise ModelRangeError(
+            f"the work has no maximum for spark advances {-hi:g} to {-lo:g} deg BTDC "
+            "(the MBT search range) at these parameters") from None
 
 
 def mbt(config: EngineConfig, tol_deg: float = MBT_TOL_DEG) -> CycleResult:
@@ -211,7 +243,9 @@ def mbt(config: EngineConfig, tol_deg: float = MBT_TOL_DEG) -> CycleResult:
     """
 
     def work(ignition_deg: float) -> float:
-        return run_cycle(config, -ignition_deg, step_deg=MBT_STEP_DEG).result.work_j
+        cycle = run_cycle(config, -ignition_deg, step_deg=MBT_STEP_DEG)
+        check_finite(cycle.trace, -ignition_deg)  # NaN work would fool the search
+        return cycle.result.work_j
 
     best = maximise_over_ignition(work, tol_deg)
     return run_cycle(config, -best, step_deg=MBT_STEP_DEG).result
