@@ -966,31 +966,48 @@ def cmd_busload(args: argparse.Namespace):
 
     kwargs = {"classic": args.classic, "bitrate": args.bitrate or 500_000,
               "data_bitrate": args.data_bitrate or 2_000_000}
-    if args.rpm is None and args.cylinders is None and not args.json:
+    one_bus = args.classic or args.bitrate or args.data_bitrate
+    if args.rpm is None and args.cylinders is None and not args.json and not one_bus:
         print(busload_report())  # the README's table: FD and classic, 1 and 4 cylinders
         return None
-    args.rpm = 6000.0 if args.rpm is None else args.rpm
-    args.cylinders = 4 if args.cylinders is None else args.cylinders
-    if args.json:
-        return bus_load(args.rpm, args.cylinders, **kwargs)
-    label = ("classic " if args.classic else "FD ") + f"{kwargs['bitrate'] // 1000}k" + (
-        "" if args.classic else f"/{kwargs['data_bitrate'] // 1000_000}M")
-    print(busload_report([args.rpm], [args.cylinders], [(label, args.classic, kwargs["bitrate"],
-                                                         kwargs["data_bitrate"])]))
-    return None
+    if args.classic and args.data_bitrate:
+        raise UsageError("--data-bitrate is for CAN FD; a classic bus has one bit rate")
+    label = ("classic " if args.classic else "FD ") + f"{kwargs['bitrate'] / 1e3:g}k" + (
+        "" if args.classic else f"/{kwargs['data_bitrate'] / 1e6:g}M")
+    bus = [(label, args.classic, kwargs["bitrate"], kwargs["data_bitrate"])]
+    if not args.json:  # the table's speeds and cylinders where not given
+        rpms = (1000, 3000, 6000) if args.rpm is None else (args.rpm,)
+        cylinders = (1, 4) if args.cylinders is None else (args.cylinders,)
+        print(busload_report(rpms, cylinders, bus))
+        return None
+    return bus_load(6000.0 if args.rpm is None else args.rpm,
+                    4 if args.cylinders is None else args.cylinders, **kwargs)
+
+
+def _presets() -> list[str]:
+    from plant.params import PRESETS
+
+    return list(PRESETS)
 
 
 def cmd_calibrate_map(args: argparse.Namespace):
     from ecu.calibrate import DEFAULT_MAP_KPA, DEFAULT_RPM, calibrate_map
 
+    out = Path(args.out)
+    if out.is_dir() or not out.parent.is_dir():  # before minutes of MBT searches
+        raise UsageError(f"--out {out}: " + ("is a directory" if out.is_dir()
+                                             else f"no directory {out.parent}"))
+
     bar = Progress(len(DEFAULT_RPM) * len(DEFAULT_MAP_KPA), not args.json)
     table = calibrate_map(preset=args.preset, margin_deg=args.margin,
                           progress=lambda i, n: bar.update(i))
     bar.close(len(DEFAULT_RPM) * len(DEFAULT_MAP_KPA))
-    out = Path(args.out)
-    tmp = out.with_name(out.name + ".partial")
-    table.save(tmp)
-    tmp.replace(out)
+    tmp = out.with_name(f".{out.name}.partial")
+    try:
+        table.save(tmp)
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)  # never a half map, under either name
     if not args.json:
         print(out.read_text())
     return {"file": str(out), "rpm": table.rpm.tolist(), "map_kpa": table.map_kpa.tolist(),
@@ -1025,15 +1042,17 @@ def register(sub) -> None:
                            help="start at once instead of waiting for the other nodes")
         p.set_defaults(handler=cmd_node, wait_peers=True, json=False)
     p = sub.add_parser("busload", help="CAN bus load of the per-cycle schedule, from the DBC")
-    p.add_argument("--rpm", type=finite_float, help="engine speed (default: a table)")
-    p.add_argument("--cylinders", type=int, help="monitored cylinders (default: a table)")
-    p.add_argument("--classic", action="store_true")
-    p.add_argument("--bitrate", type=int)
-    p.add_argument("--data-bitrate", type=int)
+    p.add_argument("--rpm", type=positive_float, help="engine speed (default: a table)")
+    p.add_argument("--cylinders", type=int, choices=range(1, 5), metavar="1-4",
+                   help="monitored cylinders (default: a table)")
+    p.add_argument("--classic", action="store_true", help="classic CAN (default: CAN FD)")
+    p.add_argument("--bitrate", type=positive_int, help="nominal bit rate, bit/s (500000)")
+    p.add_argument("--data-bitrate", type=positive_int,
+                   help="CAN FD data-phase bit rate, bit/s (2000000)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=cmd_busload)
     p = sub.add_parser("calibrate-map", help="ECU base spark map from the plant's MBT")
-    p.add_argument("--preset", default="saab")
+    p.add_argument("--preset", default="saab", choices=_presets())
     p.add_argument("--margin", type=finite_float, default=2.0, help="retard from MBT, deg")
     p.add_argument("--out", default="base_map.csv")
     p.add_argument("--json", action="store_true")
