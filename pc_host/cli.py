@@ -15,6 +15,7 @@ import argparse
 import math
 import sys
 import time
+from pathlib import Path
 
 from ionspark import UsageError, finite_float, seed_int
 
@@ -22,6 +23,8 @@ from ionspark import UsageError, finite_float, seed_int
 # runs, so that registering the commands costs every ionspark command nothing
 # (tests/test_estimate_cli.py checks these against pc_host.evaluate).
 EXAMPLE_POINT = (2300.0, 50.0)
+EXAMPLE = {"cycles": 200, "seed": 1, "cylinders": 1, "misfire_every": 0}  # --make-example
+MAX_EXAMPLE_ROWS = 1_000_000
 METHODS = "kullback-raw, kullback, lsq2, lsq3"
 DEFAULT_POINTS = "1500/55 2300/50 3000/70"
 DEFAULT_SPARK = "35 31 27 23 19 15 11 7 4"
@@ -46,8 +49,13 @@ def make_example(args: argparse.Namespace) -> dict:
     from pc_host import estimate_io as eio
     from pc_host import evaluate as ev
 
-    if args.cycles < 1 or args.cylinders < 1 or args.misfire_every < 0:
-        raise UsageError("--cycles and --cylinders must be >= 1, --misfire-every >= 0")
+    for key, default in EXAMPLE.items():
+        if getattr(args, key) is None:
+            setattr(args, key, default)
+    if not (1 <= args.cycles <= MAX_EXAMPLE_ROWS and 1 <= args.cylinders <= 4
+            and args.misfire_every >= 0):
+        raise UsageError(f"--cycles must be within 1..{MAX_EXAMPLE_ROWS}, --cylinders 1..4, "
+                         f"--misfire-every >= 0")
     rpm = EXAMPLE_POINT[0] if args.rpm is None else args.rpm
     map_kpa = EXAMPLE_POINT[1] if args.map_kpa is None else args.map_kpa
     per_point = math.ceil(args.cycles / len(ev.SPARK_ADVANCES))
@@ -85,6 +93,13 @@ def cmd_estimate(args: argparse.Namespace):
     if args.make_example:
         return make_example(args)
     _check_method(args.method)
+    given = [f"--{k.replace('_', '-')}" for k in (*EXAMPLE, "rpm", "map_kpa")
+             if getattr(args, k) is not None]
+    if given:
+        raise UsageError(f"{', '.join(given)}: only with --make-example (--input is read "
+                         f"as it is)")
+    if args.output and Path(args.output).resolve() == Path(args.input).resolve():
+        raise UsageError(f"--output {args.output} is the input file: it would be overwritten")
     try:
         buffers = eio.read_buffers(args.input)
     except eio.BufferFileError as exc:
@@ -218,11 +233,13 @@ def register(sub) -> None:
                         "(default: CSV on stdout)")
     p.add_argument("--json", action="store_true", help="print the estimates and figures as JSON")
     g = p.add_argument_group("--make-example")
-    g.add_argument("--cycles", type=int, default=200, help="rows (default 200)")
-    g.add_argument("--seed", type=seed_int, default=1, help="seed of the plant's variation")
-    g.add_argument("--cylinders", type=int, default=1, help="cylinders firing in turn")
-    g.add_argument("--misfire-every", type=int, default=0,
-                   help="every K-th cycle of a cylinder misfires (0: none)")
+    # defaults applied in make_example (None here: given with --input, they are refused)
+    g.add_argument("--cycles", type=int, help=f"rows (default {EXAMPLE['cycles']})")
+    g.add_argument("--seed", type=seed_int,
+                   help=f"seed of the plant's variation (default {EXAMPLE['seed']})")
+    g.add_argument("--cylinders", type=int, help="cylinders firing in turn (default 1)")
+    g.add_argument("--misfire-every", type=int,
+                   help="every K-th cycle of a cylinder misfires (default 0: none)")
     g.add_argument("--rpm", type=finite_float, help=f"engine speed (default {EXAMPLE_POINT[0]:g})")
     g.add_argument("--map-kpa", type=finite_float,
                    help=f"manifold pressure, kPa (default {EXAMPLE_POINT[1]:g})")

@@ -297,3 +297,20 @@ def test_an_output_in_a_missing_directory_is_named_as_asked(example, tmp_path, c
     assert ionspark.main(["estimate", "--input", str(example), "--output", str(target)]) == 2
     err = capsys.readouterr().err
     assert str(target) in err and "partial" not in err, err
+
+
+def test_the_output_may_not_be_the_input_and_example_options_need_make_example(
+        example, tmp_path, capsys):
+    copy = tmp_path / "buffers.csv"
+    copy.write_bytes(example.read_bytes())
+    for argv, needle in (
+            (["--input", str(copy), "--output", str(copy)], "is the input file"),
+            (["--input", str(copy), "--cycles", "5", "--seed", "3"],
+             "--cycles, --seed: only with --make-example"),
+            (["--make-example", str(tmp_path / "x.csv"), "--cycles", "100000000000"],
+             "--cycles must be within 1..1000000")):
+        assert ionspark.main(["estimate", *argv]) == 2
+        [line] = capsys.readouterr().err.strip().splitlines()
+        assert needle in line
+    assert copy.read_bytes() == example.read_bytes()  # the input is untouched
+    assert not (tmp_path / "x.csv").exists()
