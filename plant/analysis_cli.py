@@ -16,9 +16,11 @@ import numpy as np
 from ionspark import UsageError, finite_float
 from plant import heat_release as hrm
 from plant import identify as idm
+from plant.cli import check_option_ranges, check_plot_option, range_help
 from plant.params import LIMITS, PRESETS, EngineGeometry, HeatReleaseParams, get_preset, override
 from plant.traces import PA_PER_UNIT, PressureTrace, TraceError, read_trace, select_cycles
 
+GEOMETRY_MM = (20.0, 1000.0)  # bore, stroke and rod lengths the options accept
 HR_KEYS = ("mfb10_deg", "mfb45_deg", "mfb50_deg", "mfb85_deg", "dtd_deg", "dtb_deg",
            "qch_total_j")
 
@@ -43,20 +45,26 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("engine and model (defaults: the preset)")
     g.add_argument("--preset", default="table3", help=f"parameter preset ({', '.join(PRESETS)})")
     g.add_argument("--rpm", type=finite_float, help="engine speed of the trace, rpm")
-    g.add_argument("--bore-mm", type=finite_float, help="bore, mm")
-    g.add_argument("--stroke-mm", type=finite_float, help="stroke, mm")
-    g.add_argument("--conrod-mm", type=finite_float, help="connecting-rod length, mm")
-    g.add_argument("--compression-ratio", type=finite_float, help="r_c (sets V_c)")
+    g.add_argument("--bore-mm", type=finite_float, help="bore, mm (20-1000)")
+    g.add_argument("--stroke-mm", type=finite_float, help="stroke, mm (20-1000)")
+    g.add_argument("--conrod-mm", type=finite_float, help="connecting-rod length, mm (20-1000)")
+    g.add_argument("--compression-ratio", type=finite_float,
+                   help="r_c, sets V_c ({:g}-{:g})".format(*idm.COMPRESSION_RATIO_RANGE))
     g.add_argument("--ivc", type=finite_float, help="intake valve closing, deg ATDC (-127)")
     g.add_argument("--evo", type=finite_float, help="exhaust valve opening, deg ATDC (130)")
-    g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K")
-    g.add_argument("--c1", type=finite_float, help="Woschni heat-transfer scale C1")
-    g.add_argument("--c2", type=finite_float, help="Woschni combustion term C2")
-    g.add_argument("--vcr-pct", type=finite_float, help="crevice volume, %% of V_c")
-    g.add_argument("--t-ivc", type=finite_float, help="charge temperature at IVC, K")
-    g.add_argument("--t-wall", type=finite_float, help="wall temperature, K")
+    g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
+    g.add_argument("--c1", type=finite_float,
+                   help=range_help("--c1", "Woschni heat-transfer scale C1"))
+    g.add_argument("--c2", type=finite_float,
+                   help=range_help("--c2", "Woschni combustion term C2"))
+    g.add_argument("--vcr-pct", type=finite_float,
+                   help=range_help("--vcr-pct", "crevice volume as % of V_c"))
+    g.add_argument("--t-ivc", type=finite_float,
+                   help=range_help("--t-ivc", "charge temperature at IVC"))
+    g.add_argument("--t-wall", type=finite_float, help=range_help("--t-wall", "wall temperature"))
     s = p.add_argument_group("pressure sensor (Publ. 6 Sec. 3)")
-    s.add_argument("--gain", type=finite_float, help="sensor gain C (default 1)")
+    s.add_argument("--gain", type=finite_float,
+                   help="sensor gain C (default 1, {:g}-{:g})".format(*idm.VALUE_RANGES["gain"]))
     s.add_argument("--theta0", type=finite_float,
                    help="crank-angle phasing: true angle = recorded + THETA0, deg (default 0)")
     s.add_argument("--tau-c", type=finite_float, metavar="S",
@@ -76,13 +84,24 @@ def model_from_args(args: argparse.Namespace
     if args.preset not in PRESETS:
         raise UsageError(f"unknown preset {args.preset!r} (known: {', '.join(PRESETS)})")
     preset = get_preset(args.preset)
-    _positive(bore_mm=args.bore_mm, stroke_mm=args.stroke_mm, conrod_mm=args.conrod_mm,
-              t_ivc=args.t_ivc, t_wall=args.t_wall, gain=args.gain, tau_c=args.tau_c)
-    if args.compression_ratio is not None and not args.compression_ratio > 1.0:
-        raise UsageError(f"--compression-ratio must exceed 1, got {args.compression_ratio:g}")
-    for name, v in {"--c1": args.c1, "--c2": args.c2, "--vcr-pct": args.vcr_pct}.items():
-        if v is not None and v < 0.0:
-            raise UsageError(f"{name} must not be negative, got {v:g}")
+    _positive(gain=args.gain, tau_c=args.tau_c)
+    # a cylinder from a motorcycle's to a large diesel's; the rod is checked below
+    for name, v in {"--bore-mm": args.bore_mm, "--stroke-mm": args.stroke_mm,
+                    "--conrod-mm": args.conrod_mm}.items():
+        if v is not None and not GEOMETRY_MM[0] <= v <= GEOMETRY_MM[1]:
+            raise UsageError(f"{name} {v:g} is outside the model's range {GEOMETRY_MM[0]:g} to "
+                             f"{GEOMETRY_MM[1]:g} mm")
+    # the ranges of the plant's options (plant/cli.py), where the model is an engine
+    check_option_ranges({"--c1": args.c1, "--c2": args.c2, "--vcr-pct": args.vcr_pct,
+                         "--t-ivc": args.t_ivc, "--t-wall": args.t_wall})
+    lo, hi = idm.COMPRESSION_RATIO_RANGE
+    if args.compression_ratio is not None and not lo <= args.compression_ratio <= hi:
+        raise UsageError(f"--compression-ratio {args.compression_ratio:g} is outside the "
+                         f"model's range {lo:g} to {hi:g}")
+    lo, hi, _ = idm.VALUE_RANGES["gain"]
+    if args.gain is not None and not lo <= args.gain <= hi:
+        raise UsageError(f"--gain {args.gain:g} is outside the sensor model's range "
+                         f"{lo:g} to {hi:g}")
     if args.gamma300 is not None and not 1.1 <= args.gamma300 <= 1.45:
         raise UsageError(f"--gamma300 {args.gamma300:g} is outside 1.1-1.45")
     if args.theta0 is not None and abs(args.theta0) > 30.0:
@@ -137,6 +156,7 @@ def cmd_heat_release(args: argparse.Namespace):
     if args.sa is not None and args.motored:
         raise UsageError("--sa and --motored exclude each other")
     _positive(pivc=args.pivc)
+    check_plot_option("--plot", args.plot)
     sensor = hrm.SensorModel(gain=1.0 if args.gain is None else args.gain, offset_pa=args.p0,
                              theta0_deg=args.theta0 or 0.0, peg=args.peg, tau_c_s=args.tau_c)
     ignition = None if args.sa is None else -args.sa
@@ -210,13 +230,19 @@ def cmd_identify(args: argparse.Namespace):
     geo, hr, rpm = model_from_args(args)
     free = parse_free(args.free, args.residual)
     fixed = parse_set(args.set)
-    if args.gain is not None:
-        fixed.setdefault("gain", args.gain)
-    if args.theta0 is not None:
-        fixed.setdefault("theta0_deg", args.theta0)
+    given = {n: f"--set {n}=" for n in fixed}  # where each value came from, for messages
+    for option, name, value in (("--gain ", "gain", args.gain),
+                                ("--theta0 ", "theta0_deg", args.theta0)):
+        if value is not None and name not in fixed:
+            fixed[name], given[name] = value, option
     if args.step_deg is not None and not 0.05 <= args.step_deg <= 2.0:
         raise UsageError(f"--step-deg must be within 0.05-2 deg, got {args.step_deg:g}")
     model = idm.MotoredModel(geo, hr, rpm, args.step_deg or 1.0, args.tau_c)
+    for name, value in fixed.items():
+        lo, hi, unit = idm.value_range(name, model)
+        if not lo <= value <= hi:
+            raise UsageError(f"{given[name]}{value:g} is outside the model's range "
+                             f"{lo:.4g} to {hi:.4g}{' ' + unit if unit else ''}")
     traces = read_inputs(args)
     try:
         if args.systematic:

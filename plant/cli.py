@@ -50,7 +50,7 @@ OPTION_RANGES: dict[str, tuple[float, float, str, bool]] = {
 }
 
 
-def _range_help(option: str, text: str) -> str:
+def range_help(option: str, text: str) -> str:
     lo, hi, unit, _ = OPTION_RANGES[option]
     return f"{text} ({lo:g}-{hi:g}{' ' + unit if unit else ''})".replace("%", "%%")
 
@@ -62,7 +62,7 @@ def check_option_ranges(values: dict[str, float | None]) -> None:
             continue
         lo, hi, unit, open_low = OPTION_RANGES[name]
         if not (lo < value if open_low else lo <= value) or value > hi:
-            raise UsageError(f"{name} {value:g} is outside the model's range {lo:g}-{hi:g}"
+            raise UsageError(f"{name} {value:g} is outside the model's range {lo:g} to {hi:g}"
                              f"{' ' + unit if unit else ''}{f' ({lo:g} excluded)' * open_low}")
 
 
@@ -72,25 +72,25 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rpm", type=finite_float, help="engine speed, rpm")
     g.add_argument("--map-kpa", type=finite_float, help="manifold pressure, kPa")
     g.add_argument("--dtd", type=finite_float,
-                   help=_range_help("--dtd", "flame-development angle (fixes burn)"))
+                   help=range_help("--dtd", "flame-development angle (fixes burn)"))
     g.add_argument("--dtb", type=finite_float,
-                   help=_range_help("--dtb", "rapid-burn angle (fixes burn)"))
+                   help=range_help("--dtb", "rapid-burn angle (fixes burn)"))
     g.add_argument("--burn-model", choices=["fixed", "eq5"], help="burn angles fixed or eq. 5")
     g.add_argument("--c1", type=finite_float,
-                   help=_range_help("--c1", "Woschni heat-transfer scale C1"))
+                   help=range_help("--c1", "Woschni heat-transfer scale C1"))
     g.add_argument("--c2", type=finite_float,
-                   help=_range_help("--c2", "Woschni combustion term C2"))
+                   help=range_help("--c2", "Woschni combustion term C2"))
     g.add_argument("--vcr-pct", type=finite_float,
-                   help=_range_help("--vcr-pct", "crevice volume as % of the clearance volume"))
+                   help=range_help("--vcr-pct", "crevice volume as % of the clearance volume"))
     g.add_argument("--qin", type=finite_float,
-                   help=_range_help("--qin", "input energy Q_in at the preset's load"))
+                   help=range_help("--qin", "input energy Q_in at the preset's load"))
     g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
     g.add_argument("--t-ivc", type=finite_float,
-                   help=_range_help("--t-ivc", "charge temperature at IVC"))
-    g.add_argument("--t-wall", type=finite_float, help=_range_help("--t-wall", "wall temperature"))
+                   help=range_help("--t-ivc", "charge temperature at IVC"))
+    g.add_argument("--t-wall", type=finite_float, help=range_help("--t-wall", "wall temperature"))
     g.add_argument("--water", type=finite_float, help="water injection / humidity level 0..1")
     g.add_argument("--solver-step", type=finite_float,
-                   help=_range_help("--solver-step", "RK4 step"))
+                   help=range_help("--solver-step", "RK4 step"))
 
 def config_from_args(args: argparse.Namespace) -> EngineConfig:
     """Preset + command-line overrides, validated against the model's range."""
@@ -140,7 +140,7 @@ def _diverged(args: argparse.Namespace, exc: ModelDiverged) -> UsageError:
     return UsageError(f"the model diverged at these parameters: {_given(args)} ({exc})")
 
 
-def _check_plot(option: str, path: str | None) -> None:
+def check_plot_option(option: str, path: str | None) -> None:
     """Refuse an unusable image name before the simulation, not after it."""
     if path is None:
         return
@@ -225,7 +225,7 @@ def cmd_cycle(args: argparse.Namespace):
         _check_sa(cfg, sa)
     if args.csv:
         cycle_csv_paths(args.csv)
-    _check_plot("--plot", args.plot)
+    check_plot_option("--plot", args.plot)
     rng = np.random.default_rng(args.seed)
     cycle = run_cycle(cfg, sa, rng)
     try:
@@ -263,7 +263,7 @@ def cmd_sweep(args: argparse.Namespace):
         raise UsageError(f"{len(sas)} sweep points is too many (at most 2000)")
     for sa in (lo, hi):
         _check_sa(cfg, sa)
-    _check_plot("--plot", args.plot)
+    check_plot_option("--plot", args.plot)
     try:
         results = sweep(cfg, sas)
     except ModelDiverged as exc:

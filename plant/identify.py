@@ -78,6 +78,21 @@ TIE_FRACTION = 0.8  # components within 20 % of the largest count as a tie
 PENALTY = 1e9  # residual of a parameter point where the model is undefined
 TEMP_RANGE_K = (150.0, 2000.0)  # T_w, T_ivc outside this are not the model's gas and walls
 MAX_NFEV_PER_PARAMETER = 25
+# The range of a value the caller gives a parameter (fixed, or the start of a
+# free one): inside the domain of _valid with room to move, and the same ranges
+# as the engine's own options (plant/cli.py OPTION_RANGES). (low, high, unit)
+VALUE_RANGES: dict[str, tuple[float, float, str]] = {
+    "gamma300": (1.1, 1.45, ""),
+    "theta0_deg": (-2.5, 2.5, "deg"),  # the fit's window keeps 3 deg inside IVC-EVO
+    "p0_pa": (-5e5, 5e5, "Pa"),
+    "pivc_pa": (5e3, 5e5, "Pa"),
+    "gain": (0.2, 5.0, ""),
+    "c1": (0.0, 10.0, ""),
+    "tw_k": (300.0, 700.0, "K"),
+    "tivc_k": (250.0, 600.0, "K"),
+}
+COMPRESSION_RATIO_RANGE = (4.0, 25.0)  # sets the range of vc_m3
+VCR_FRACTION_RANGE = (0.0, 0.10)  # of V_c: the range of vcr_m3
 
 
 def residual_parameters(residual: str) -> tuple[str, ...]:
@@ -160,15 +175,39 @@ def predicted_pressure(model: MotoredModel, theta_rec: np.ndarray,
     return th["gain"] * hermite(tr.theta_deg, p, dp, theta_rec + th["theta0_deg"]) + th["p0_pa"]
 
 
+def value_range(name: str, model: MotoredModel) -> tuple[float, float, str]:
+    """(low, high, unit) of a value given for parameter ``name`` (see VALUE_RANGES);
+    the volumes' follow the model's displacement and clearance volume."""
+    if name == "vc_m3":
+        vd = model.geometry.displacement_m3
+        lo_r, hi_r = COMPRESSION_RATIO_RANGE
+        return vd / (hi_r - 1.0), vd / (lo_r - 1.0), f"m^3 (compression ratio {lo_r:g}-{hi_r:g})"
+    if name == "vcr_m3":
+        vc = model.geometry.clearance_m3
+        lo_f, hi_f = VCR_FRACTION_RANGE
+        return lo_f * vc, hi_f * vc, f"m^3 ({100 * lo_f:g}-{100 * hi_f:g} % of V_c)"
+    if name not in VALUE_RANGES:
+        raise ValueError(f"unknown parameter {name!r} (known: {', '.join(PARAMETERS)})")
+    return VALUE_RANGES[name]
+
+
+def outside_domain(th: Mapping[str, float]) -> list[str]:
+    """The parameters of ``th`` outside the physical domain of the model; there r
+    is a flat penalty, which LM backs away from. (Without it an over-parameterised
+    fit can slide down the T_ivc-T_w-C1 valley to gas temperatures of a few
+    kelvin.) V_cr may go negative, as the thesis saw (Sec. 5.1)."""
+    ok = {"gain": 0.1 < th["gain"] < 10.0, "c1": 0.0 <= th["c1"] < 50.0,
+          "tw_k": TEMP_RANGE_K[0] < th["tw_k"] < TEMP_RANGE_K[1],
+          "tivc_k": TEMP_RANGE_K[0] < th["tivc_k"] < TEMP_RANGE_K[1],
+          "vc_m3": th["vc_m3"] > 0.0, "pivc_pa": th["pivc_pa"] > 0.0,
+          "gamma300": 1.05 < th["gamma300"] < 1.8,
+          "theta0_deg": abs(th["theta0_deg"]) < EDGE_MARGIN_DEG}
+    return [n for n, good in ok.items() if not good]  # NaN fails every test: outside
+
+
 def _valid(th: Mapping[str, float]) -> bool:
-    """The physical domain of the model; outside it r is a flat penalty, which LM
-    backs away from. (Without it an over-parameterised fit can slide down the
-    T_ivc-T_w-C1 valley to gas temperatures of a few kelvin.) V_cr may go
-    negative, as the thesis saw (Sec. 5.1)."""
-    return (0.1 < th["gain"] < 10.0 and all(TEMP_RANGE_K[0] < th[n] < TEMP_RANGE_K[1]
-                                            for n in ("tw_k", "tivc_k"))
-            and 0.0 <= th["c1"] < 50.0 and th["vc_m3"] > 0.0 and th["pivc_pa"] > 0.0
-            and 1.05 < th["gamma300"] < 1.8 and abs(th["theta0_deg"]) < EDGE_MARGIN_DEG)
+    """Inside the model's domain (:func:`outside_domain` is empty)."""
+    return not outside_domain(th)
 
 
 class Residual:
@@ -360,8 +399,16 @@ def identify(model: MotoredModel, traces: Sequence[PressureTrace], free: Sequenc
     if not traces:
         raise ValueError("no cycles to identify")
     free = tuple(free)
-    fits = [fit(model, tr, free, nominal_parameters(model, tr, fixed), residual)
-            for tr in traces]
+    fits = []
+    for tr in traces:
+        start = nominal_parameters(model, tr, fixed)
+        bad = outside_domain(start)
+        if bad:  # every residual would be the penalty: a "fit" of nothing
+            label = f"{tr.source} cycle {tr.cycle}" if tr.cycle else tr.source
+            shown = ", ".join(f"{n} {start[n]:.4g}" for n in bad)
+            raise ValueError(f"{label}: the starting point is outside the model's domain "
+                             f"({shown}); give other values (--set)")
+        fits.append(fit(model, tr, free, start, residual))
     names = list(PARAMETERS)
     est = {n: float(np.mean([f.estimates[n] for f in fits])) for n in names}
     std = {n: float(np.std([f.estimates[n] for f in fits], ddof=1)) if len(fits) > 1 else 0.0

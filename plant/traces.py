@@ -28,7 +28,9 @@ Within a cycle the angle must increase strictly. Every problem is a
 from __future__ import annotations
 
 import csv
+import gc
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,8 +84,10 @@ def _unit_from_name(name: str) -> str | None:
 
 
 def _pick(names: list[str], wanted: str | None, defaults: tuple[str, ...], what: str,
-          required: bool = True) -> str | None:
-    """The column called ``wanted`` (exact, then case-insensitive) or the first default."""
+          required: bool = True, source: Path | None = None, kind: str = "column"
+          ) -> str | None:
+    """The column called ``wanted`` (exact, then case-insensitive) or the first default;
+    ``source`` (the file) and ``kind`` ("column" or "channel") are for the message."""
     lower = {n.lower(): n for n in names}
     for cand in ([wanted] if wanted else list(defaults)):
         if cand in names:
@@ -94,7 +98,8 @@ def _pick(names: list[str], wanted: str | None, defaults: tuple[str, ...], what:
         return None
     shown = ", ".join(names[:12]) + (", ..." if len(names) > 12 else "")
     asked = repr(wanted) if wanted else " or ".join(repr(d) for d in defaults)
-    raise TraceError(f"no {what} column {asked} (columns: {shown or 'none'})")
+    where = f"{source}: " if source is not None else ""
+    raise TraceError(f"{where}no {what} {kind} {asked} ({kind}s: {shown or 'none'})")
 
 
 def _float(text: str, decimal_comma: bool) -> float:
@@ -110,14 +115,23 @@ def _read_csv_table(path: Path) -> tuple[list[str], dict[str, str], list[list[st
         text = path.read_text(encoding="utf-8-sig", errors="replace")
     except IsADirectoryError:
         raise TraceError(f"{path} is a directory, not a trace file") from None
-    lines = [ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+    # (line number in the file, text) of the lines that are not blank or comments
+    numbered = [(i, ln) for i, ln in enumerate(text.splitlines(), start=1)
+                if ln.strip() and not ln.lstrip().startswith("#")]
+    if not numbered:
         raise TraceError(f"{path} is empty")
-    head = lines[0]
+    head = numbered[0][1]
     delim = max((";", "\t", ","), key=head.count)
     if head.count(delim) == 0:
         delim = ","
-    rows = list(csv.reader(lines, delimiter=delim))
+    reader = csv.reader((ln for _, ln in numbered), delimiter=delim)
+    try:
+        rows = list(reader)
+    except csv.Error as exc:  # e.g. a field over csv's 128 KiB limit
+        line = numbered[max(reader.line_num, 1) - 1][0]
+        why = ("a field is longer than the CSV reader's limit "
+               f"({csv.field_size_limit()} characters)" if "field limit" in str(exc) else exc)
+        raise TraceError(f"{path}: line {line}: {why}") from None
     names = [n.strip() for n in rows[0]]
     decimal_comma = delim == ";"
     units: dict[str, str] = {}
@@ -151,9 +165,10 @@ def read_csv(path: str | Path, pressure_channel: str | None = None,
     """The cycles of a CSV export (see the module docstring)."""
     path = Path(path)
     names, units, rows, dec = _read_csv_table(path)
-    pcol = _pick(names, pressure_channel, DEFAULT_PRESSURE_NAMES, "pressure")
-    acol = _pick(names, angle_channel, DEFAULT_ANGLE_NAMES, "crank-angle")
-    ccol = _pick(names, cycle_channel, DEFAULT_CYCLE_NAMES, "cycle", required=bool(cycle_channel))
+    pcol = _pick(names, pressure_channel, DEFAULT_PRESSURE_NAMES, "pressure", source=path)
+    acol = _pick(names, angle_channel, DEFAULT_ANGLE_NAMES, "crank-angle", source=path)
+    ccol = _pick(names, cycle_channel, DEFAULT_CYCLE_NAMES, "cycle", required=bool(cycle_channel),
+                 source=path)
     if not rows:
         raise TraceError(f"{path} has a header but no samples")
     theta = _column(rows, names.index(acol), acol, dec, path)
@@ -168,7 +183,11 @@ def read_csv(path: str | Path, pressure_channel: str | None = None,
             extra[n] = _column(rows, j, n, dec, path)
         except TraceError:
             continue  # a text column: not needed
-    return _split(theta, p * unit_factor(unit), cyc, str(path), extra)
+    try:
+        factor = unit_factor(unit)
+    except TraceError as exc:
+        raise TraceError(f"{path}: column {pcol!r}: {exc} (or give --unit)") from None
+    return _split(theta, p * factor, cyc, str(path), extra)
 
 
 def read_mdf(path: str | Path, pressure_channel: str | None = None,
@@ -180,17 +199,14 @@ def read_mdf(path: str | Path, pressure_channel: str | None = None,
     except ImportError:
         raise TraceError("reading MDF4 needs asammdf (pip install asammdf)") from None
     path = Path(path)
-    try:
-        mdf = MDF(str(path))
-    except Exception as exc:  # asammdf raises many kinds on a bad file
-        raise TraceError(f"{path} is not a readable MDF file ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else 'no detail'})") from None
+    mdf = _open_mdf(MDF, path)
     try:
         names = sorted(mdf.channels_db)
-        pname = _pick(names, pressure_channel, DEFAULT_PRESSURE_NAMES, "pressure")
-        aname = _pick(names, angle_channel, DEFAULT_ANGLE_NAMES, "crank-angle")
+        where = {"source": path, "kind": "channel"}
+        pname = _pick(names, pressure_channel, DEFAULT_PRESSURE_NAMES, "pressure", **where)
+        aname = _pick(names, angle_channel, DEFAULT_ANGLE_NAMES, "crank-angle", **where)
         cname = _pick(names, cycle_channel, DEFAULT_CYCLE_NAMES, "cycle",
-                      required=bool(cycle_channel))
+                      required=bool(cycle_channel), **where)
         psig = _mdf_get(mdf, pname, path)
         asig = _mdf_get(mdf, aname, path)
         csig = None if cname is None else _mdf_get(mdf, cname, path)
@@ -205,9 +221,46 @@ def read_mdf(path: str | Path, pressure_channel: str | None = None,
     elif wraps is not None:
         cyc = wraps
     sig_unit = psig.unit.decode() if isinstance(psig.unit, bytes) else (psig.unit or "")
-    unit = unit or (sig_unit.strip("[]() ") if sig_unit.strip().lower() in PA_PER_UNIT
-                    else None) or _unit_from_name(pname) or "pa"
-    return _split(theta, p * unit_factor(unit), cyc, str(path), {}, wrap=cyc is None)
+    # the channel's unit, as a CSV's unit row: an unknown one is refused, not read as Pa
+    unit = unit or sig_unit.strip("[]() ") or _unit_from_name(pname) or "pa"
+    try:
+        factor = unit_factor(unit)
+    except TraceError as exc:
+        raise TraceError(f"{path}: channel {pname!r}: {exc} (or give --unit)") from None
+    return _split(theta, p * factor, cyc, str(path), {}, wrap=cyc is None)
+
+
+def _is_asammdf_del(unraisable) -> bool:
+    obj = unraisable.object
+    return (getattr(obj, "__name__", "") == "__del__"
+            and getattr(obj, "__module__", "").startswith("asammdf"))
+
+
+def _open_mdf(mdf_class, path: Path):
+    """``mdf_class(path)``, or a TraceError. asammdf leaves a half-built object
+    behind a file it cannot read, whose ``__del__`` then fails noisily
+    ("Exception ignored in MDF4.__del__ ... no attribute '_file'") after our
+    one-line error; that object is collected here, with that one report muted."""
+    previous = sys.unraisablehook
+
+    def hook(unraisable) -> None:
+        if not _is_asammdf_del(unraisable):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
+    try:
+        try:
+            return mdf_class(str(path))
+        except Exception as exc:  # asammdf raises many kinds on a bad file
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            # its messages may quote an internal object (<mmap.mmap ...>): not for the user
+            if not first or "<" in first:
+                first = "not a valid MDF file"
+            detail = f"{type(exc).__name__}: {first}"
+        gc.collect()  # the traceback, and with it the half-built MDF, is gone: collect cycles
+    finally:
+        sys.unraisablehook = previous
+    raise TraceError(f"{path} is not a readable MDF file ({detail})")
 
 
 def _mdf_get(mdf, name: str, path: Path):
@@ -293,25 +346,29 @@ def read_trace(path: str | Path, pressure_channel: str | None = None,
 
 
 def select_cycles(traces: list[PressureTrace], spec: str | None) -> list[PressureTrace]:
-    """Cycles by index: ``"0-9"``, ``"1,3,5"``, ``"2"``, ``"all"`` or None (all)."""
+    """Cycles by index: ``"0-9"``, ``"1,3,5"``, ``"2"``, ``"all"`` or None (all).
+
+    Every index is checked against the input's cycles before any range is
+    expanded, so ``0-99999999999`` is a message, not a huge list."""
     if spec is None or spec.strip().lower() == "all":
         return traces
-    wanted: list[int] = []
-    try:
-        for part in spec.split(","):
-            part = part.strip()
-            if "-" in part:
-                lo, hi = part.split("-", 1)
-                wanted.extend(range(int(lo), int(hi) + 1))
-            else:
-                wanted.append(int(part))
-    except ValueError:
-        raise TraceError(f"--cycles {spec!r}: give indices like 0-9 or 1,3,5") from None
     n = len(traces)
-    bad = [i for i in wanted if not 0 <= i < n]
-    if bad:
-        raise TraceError(f"--cycles {spec!r}: cycle {bad[0]} does not exist (the input has "
-                         f"{n} cycle{'s' if n != 1 else ''}: 0-{n - 1})")
+    have = f"the input has {n} cycle{'s' if n != 1 else ''}" + (f": 0-{n - 1}" if n else "")
+    wanted: list[int] = []
+    for part in spec.split(","):
+        first, dash, last = part.strip().partition("-")
+        try:
+            lo = int(first)
+            hi = int(last) if dash else lo
+        except ValueError:
+            raise TraceError(f"--cycles {spec!r}: give indices like 0-9 or 1,3,5") from None
+        if hi < lo:
+            raise TraceError(f"--cycles {spec!r}: {part.strip()} is a reversed range "
+                             "(give FIRST-LAST)")
+        for i in (lo, hi):
+            if not 0 <= i < n:
+                raise TraceError(f"--cycles {spec!r}: cycle {i} does not exist ({have})")
+        wanted.extend(range(lo, hi + 1))
     return [traces[i] for i in wanted]
 
 
