@@ -991,7 +991,9 @@ def _presets() -> list[str]:
 
 
 def cmd_calibrate_map(args: argparse.Namespace):
-    from ecu.calibrate import DEFAULT_MAP_KPA, DEFAULT_RPM, calibrate_map
+    from ecu.calibrate import DEFAULT_MAP_KPA, DEFAULT_RPM, calibrate_map, check_request
+
+    check_request(args.preset, args.margin)  # before the progress bar and the searches
 
     out = Path(args.out)
     if out.is_dir() or not out.parent.is_dir():  # before minutes of MBT searches
