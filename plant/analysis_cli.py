@@ -16,7 +16,13 @@ import numpy as np
 from ionspark import UsageError, finite_float
 from plant import heat_release as hrm
 from plant import identify as idm
-from plant.cli import check_option_ranges, check_plot_option, range_help
+from plant.cli import (
+    HEAT_RELEASE_OPTIONS,
+    TEMPERATURE_OPTIONS,
+    add_range_options,
+    check_option_ranges,
+    check_plot_option,
+)
 from plant.params import LIMITS, PRESETS, EngineGeometry, HeatReleaseParams, get_preset, override
 from plant.traces import PA_PER_UNIT, PressureTrace, TraceError, read_trace, select_cycles
 
@@ -53,15 +59,8 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ivc", type=finite_float, help="intake valve closing, deg ATDC (-127)")
     g.add_argument("--evo", type=finite_float, help="exhaust valve opening, deg ATDC (130)")
     g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
-    g.add_argument("--c1", type=finite_float,
-                   help=range_help("--c1", "Woschni heat-transfer scale C1"))
-    g.add_argument("--c2", type=finite_float,
-                   help=range_help("--c2", "Woschni combustion term C2"))
-    g.add_argument("--vcr-pct", type=finite_float,
-                   help=range_help("--vcr-pct", "crevice volume as % of V_c"))
-    g.add_argument("--t-ivc", type=finite_float,
-                   help=range_help("--t-ivc", "charge temperature at IVC"))
-    g.add_argument("--t-wall", type=finite_float, help=range_help("--t-wall", "wall temperature"))
+    add_range_options(g, HEAT_RELEASE_OPTIONS)
+    add_range_options(g, TEMPERATURE_OPTIONS)
     s = p.add_argument_group("pressure sensor (Publ. 6 Sec. 3)")
     s.add_argument("--gain", type=finite_float,
                    help="sensor gain C (default 1, {:g}-{:g})".format(*idm.VALUE_RANGES["gain"]))

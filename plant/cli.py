@@ -55,6 +55,21 @@ def range_help(option: str, text: str) -> str:
     return f"{text} ({lo:g}-{hi:g}{' ' + unit if unit else ''})".replace("%", "%%")
 
 
+#: The heat-release constants both the simulation and the analysis take, with their help.
+HEAT_RELEASE_OPTIONS = (
+    ("--c1", "Woschni heat-transfer scale C1"),
+    ("--c2", "Woschni combustion term C2"),
+    ("--vcr-pct", "crevice volume as % of the clearance volume"),
+)
+TEMPERATURE_OPTIONS = (("--t-ivc", "charge temperature at IVC"), ("--t-wall", "wall temperature"))
+
+
+def add_range_options(g, options: tuple[tuple[str, str], ...]) -> None:
+    """Float options checked against :data:`OPTION_RANGES`, their range in the help."""
+    for name, text in options:
+        g.add_argument(name, type=finite_float, help=range_help(name, text))
+
+
 def check_option_ranges(values: dict[str, float | None]) -> None:
     """Refuse a model option outside :data:`OPTION_RANGES`, in one line."""
     for name, value in values.items():
@@ -76,18 +91,10 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--dtb", type=finite_float,
                    help=range_help("--dtb", "rapid-burn angle (fixes burn)"))
     g.add_argument("--burn-model", choices=["fixed", "eq5"], help="burn angles fixed or eq. 5")
-    g.add_argument("--c1", type=finite_float,
-                   help=range_help("--c1", "Woschni heat-transfer scale C1"))
-    g.add_argument("--c2", type=finite_float,
-                   help=range_help("--c2", "Woschni combustion term C2"))
-    g.add_argument("--vcr-pct", type=finite_float,
-                   help=range_help("--vcr-pct", "crevice volume as % of the clearance volume"))
-    g.add_argument("--qin", type=finite_float,
-                   help=range_help("--qin", "input energy Q_in at the preset's load"))
+    add_range_options(g, HEAT_RELEASE_OPTIONS)
+    add_range_options(g, (("--qin", "input energy Q_in at the preset's load"),))
     g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
-    g.add_argument("--t-ivc", type=finite_float,
-                   help=range_help("--t-ivc", "charge temperature at IVC"))
-    g.add_argument("--t-wall", type=finite_float, help=range_help("--t-wall", "wall temperature"))
+    add_range_options(g, TEMPERATURE_OPTIONS)
     g.add_argument("--water", type=finite_float, help="water injection / humidity level 0..1")
     g.add_argument("--solver-step", type=finite_float,
                    help=range_help("--solver-step", "RK4 step"))
