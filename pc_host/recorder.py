@@ -93,8 +93,10 @@ class RecorderNode(NodeBase):
         if name == "TestCellCommand":
             command = (self.from_cycle(name, int(s["FromCycle"]),
                                        max(self._last.values(), default=0)), s)
-            # the cyclic repeats of the present state add nothing (and would pile up)
-            if not self.commands or _differs(self.commands[-1], command):
+            # the cyclic repeats of the present state add nothing (and would pile up:
+            # they are dated to the test cell's latest cycle, so only what they command
+            # tells them from a change)
+            if not self.commands or _differs(self.commands[-1][1], s):
                 self.commands.append(command)
             return []
         if "Cylinder" not in s or "Cycle" not in s:
@@ -173,11 +175,10 @@ class RecorderNode(NodeBase):
                 "incomplete_rows": self.incomplete_rows(), "faults": self.faults.as_dict()}
 
 
-def _differs(a: tuple[int, dict], b: tuple[int, dict]) -> bool:
-    """Two logged commands differ in their cycle or in what they command (not in the
-    E2E counter and CRC that every repeat changes)."""
-    return a[0] != b[0] or any(a[1][k] != b[1][k] for k in a[1] if k not in ("Crc",
-                                                                             "AliveCounter"))
+def _differs(a: dict, b: dict) -> bool:
+    """Two TestCellCommands command different things (their E2E counter and CRC,
+    which every frame changes, and their FromCycle aside)."""
+    return any(a[k] != b[k] for k in a if k not in ("Crc", "AliveCounter", "FromCycle"))
 
 
 def _fmt(v):

@@ -121,9 +121,8 @@ class PlantNode(NodeBase):
         self.cfg = config
         self.pace = pace
         # frames carry the cycle modulo their field; matched once per frame
-        self._cycle_bits = self.rx.contract.cycle_signal(
+        self._cycle_modulo = 1 << self.rx.contract.cycle_signal(
             self.rx.contract.message("EcuSpark")).length
-        self._cycle_modulo = 1 << self._cycle_bits
         self.monitored = list(SAAB_23.firing_order[: config.cylinders])
         self.slot = {c: SAAB_23.firing_order.index(c) for c in self.monitored}
         self.engine = EngineConfig.from_preset(config.preset)

@@ -241,3 +241,21 @@ def test_a_repeat_is_dated_no_earlier_than_the_engine_cycle_the_test_cell_saw():
     repeat = decoded(cell.on_timer(1.0), "TestCellCommand")[0]
     assert repeat["ClosedLoopEnable"] == 1
     assert extend_from_cycle(int(repeat["FromCycle"]), 64_600, 16) == 64_600
+
+
+def test_the_recorder_logs_changes_not_repeats():
+    """Repeats (dated to the test cell's latest cycle) add nothing to the reference
+    log; every change does, a change back to an earlier state included."""
+    from pc_host.recorder import RecorderNode
+
+    rec = RecorderNode(None)
+    command = {"ClosedLoopEnable": 1, "FeedbackSource": "ion", "PppReference": 16.0,
+               "WaterInjection": 0.0}
+    for from_cycle, ref in ((0, 16.0), (50, 16.0), (100, 19.0), (120, 19.0), (200, 16.0),
+                            (230, 16.0)):
+        rec.on_frame(ENC.encode("TestCellCommand", {**command, "FromCycle": from_cycle,
+                                                    "PppReference": ref}), 0.0)
+    assert [(c, s["PppReference"]) for c, s in rec.commands] == [(0, 16.0), (100, 19.0),
+                                                                 (200, 16.0)]
+    assert [rec._reference(k, rec.commands)[0] for k in (99, 100, 199, 250)] == [
+        16.0, 19.0, 19.0, 16.0]
