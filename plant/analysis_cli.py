@@ -18,6 +18,7 @@ from plant import heat_release as hrm
 from plant import identify as idm
 from plant.cli import (
     HEAT_RELEASE_OPTIONS,
+    OPTION_RANGES,
     TEMPERATURE_OPTIONS,
     add_range_options,
     check_option_ranges,
@@ -27,6 +28,16 @@ from plant.params import LIMITS, PRESETS, EngineGeometry, HeatReleaseParams, get
 from plant.traces import PA_PER_UNIT, PressureTrace, TraceError, read_trace, select_cycles
 
 GEOMETRY_MM = (20.0, 1000.0)  # bore, stroke and rod lengths the options accept
+#: The plant's option ranges, and those of the options only the analysis has: a
+#: cylinder from a motorcycle's to a large diesel's (the rod is checked below), the
+#: compression ratio and the sensor's gain.
+ANALYSIS_RANGES: dict[str, tuple[float, float, str, bool]] = {
+    **OPTION_RANGES,
+    **{name: (*GEOMETRY_MM, "mm", False) for name in ("--bore-mm", "--stroke-mm",
+                                                       "--conrod-mm")},
+    "--compression-ratio": (*idm.COMPRESSION_RATIO_RANGE, "", False),
+    "--gain": (*idm.VALUE_RANGES["gain"][:2], "", False),
+}
 HR_KEYS = ("mfb10_deg", "mfb45_deg", "mfb50_deg", "mfb85_deg", "dtd_deg", "dtb_deg",
            "qch_total_j")
 
@@ -58,7 +69,7 @@ def add_model_options(p: argparse.ArgumentParser) -> None:
                    help="r_c, sets V_c ({:g}-{:g})".format(*idm.COMPRESSION_RATIO_RANGE))
     g.add_argument("--ivc", type=finite_float, help="intake valve closing, deg ATDC (-127)")
     g.add_argument("--evo", type=finite_float, help="exhaust valve opening, deg ATDC (130)")
-    g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
+    add_range_options(g, (("--gamma300", "gamma at 300 K"),))
     add_range_options(g, HEAT_RELEASE_OPTIONS)
     add_range_options(g, TEMPERATURE_OPTIONS)
     s = p.add_argument_group("pressure sensor (Publ. 6 Sec. 3)")
@@ -83,26 +94,12 @@ def model_from_args(args: argparse.Namespace
     if args.preset not in PRESETS:
         raise UsageError(f"unknown preset {args.preset!r} (known: {', '.join(PRESETS)})")
     preset = get_preset(args.preset)
-    _positive(gain=args.gain, tau_c=args.tau_c)
-    # a cylinder from a motorcycle's to a large diesel's; the rod is checked below
-    for name, v in {"--bore-mm": args.bore_mm, "--stroke-mm": args.stroke_mm,
-                    "--conrod-mm": args.conrod_mm}.items():
-        if v is not None and not GEOMETRY_MM[0] <= v <= GEOMETRY_MM[1]:
-            raise UsageError(f"{name} {v:g} is outside the model's range {GEOMETRY_MM[0]:g} to "
-                             f"{GEOMETRY_MM[1]:g} mm")
-    # the ranges of the plant's options (plant/cli.py), where the model is an engine
-    check_option_ranges({"--c1": args.c1, "--c2": args.c2, "--vcr-pct": args.vcr_pct,
-                         "--t-ivc": args.t_ivc, "--t-wall": args.t_wall})
-    lo, hi = idm.COMPRESSION_RATIO_RANGE
-    if args.compression_ratio is not None and not lo <= args.compression_ratio <= hi:
-        raise UsageError(f"--compression-ratio {args.compression_ratio:g} is outside the "
-                         f"model's range {lo:g} to {hi:g}")
-    lo, hi, _ = idm.VALUE_RANGES["gain"]
-    if args.gain is not None and not lo <= args.gain <= hi:
-        raise UsageError(f"--gain {args.gain:g} is outside the sensor model's range "
-                         f"{lo:g} to {hi:g}")
-    if args.gamma300 is not None and not 1.1 <= args.gamma300 <= 1.45:
-        raise UsageError(f"--gamma300 {args.gamma300:g} is outside 1.1-1.45")
+    _positive(tau_c=args.tau_c)
+    check_option_ranges({"--bore-mm": args.bore_mm, "--stroke-mm": args.stroke_mm,
+                         "--conrod-mm": args.conrod_mm, "--c1": args.c1, "--c2": args.c2,
+                         "--vcr-pct": args.vcr_pct, "--t-ivc": args.t_ivc,
+                         "--t-wall": args.t_wall, "--compression-ratio": args.compression_ratio,
+                         "--gain": args.gain, "--gamma300": args.gamma300}, ANALYSIS_RANGES)
     if args.theta0 is not None and abs(args.theta0) > 30.0:
         raise UsageError(f"--theta0 {args.theta0:g} deg is not a phasing error (|theta0| <= 30)")
     mm = 1e-3

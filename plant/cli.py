@@ -45,6 +45,7 @@ OPTION_RANGES: dict[str, tuple[float, float, str, bool]] = {
     "--qin": (0.0, 1800.0, "J", True),
     "--t-ivc": (250.0, 600.0, "K", False),
     "--t-wall": (300.0, 700.0, "K", False),
+    "--gamma300": (1.1, 1.45, "", False),
     # the presets' 1 deg passed the convergence test; 0.05 deg is ~7000 steps a cycle
     "--solver-step": (0.05, 2.0, "deg", False),
 }
@@ -70,12 +71,15 @@ def add_range_options(g, options: tuple[tuple[str, str], ...]) -> None:
         g.add_argument(name, type=finite_float, help=range_help(name, text))
 
 
-def check_option_ranges(values: dict[str, float | None]) -> None:
-    """Refuse a model option outside :data:`OPTION_RANGES`, in one line."""
+def check_option_ranges(values: dict[str, float | None],
+                        ranges: dict[str, tuple[float, float, str, bool]] = OPTION_RANGES
+                        ) -> None:
+    """Refuse a model option outside its range (:data:`OPTION_RANGES`, or a
+    command's own table that extends it), in one line."""
     for name, value in values.items():
         if value is None:
             continue
-        lo, hi, unit, open_low = OPTION_RANGES[name]
+        lo, hi, unit, open_low = ranges[name]
         if not (lo < value if open_low else lo <= value) or value > hi:
             raise UsageError(f"{name} {value:g} is outside the model's range {lo:g} to {hi:g}"
                              f"{' ' + unit if unit else ''}{f' ({lo:g} excluded)' * open_low}")
@@ -93,7 +97,7 @@ def add_engine_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--burn-model", choices=["fixed", "eq5"], help="burn angles fixed or eq. 5")
     add_range_options(g, HEAT_RELEASE_OPTIONS)
     add_range_options(g, (("--qin", "input energy Q_in at the preset's load"),))
-    g.add_argument("--gamma300", type=finite_float, help="gamma at 300 K (1.1-1.45)")
+    add_range_options(g, (("--gamma300", "gamma at 300 K"),))
     add_range_options(g, TEMPERATURE_OPTIONS)
     g.add_argument("--water", type=finite_float, help="water injection / humidity level 0..1")
     g.add_argument("--solver-step", type=finite_float,
@@ -107,9 +111,8 @@ def config_from_args(args: argparse.Namespace) -> EngineConfig:
     vcr = None if args.vcr_pct is None else args.vcr_pct / 100.0
     check_option_ranges({"--dtd": args.dtd, "--dtb": args.dtb, "--c1": args.c1, "--c2": args.c2,
                          "--vcr-pct": args.vcr_pct, "--qin": args.qin, "--t-ivc": args.t_ivc,
-                         "--t-wall": args.t_wall, "--solver-step": args.solver_step})
-    if args.gamma300 is not None and not 1.1 <= args.gamma300 <= 1.45:
-        raise UsageError(f"--gamma300 {args.gamma300:g} is outside 1.1-1.45")
+                         "--t-wall": args.t_wall, "--solver-step": args.solver_step,
+                         "--gamma300": args.gamma300})
     if args.water is not None and not 0.0 <= args.water <= 1.0:
         raise UsageError(f"--water must be within 0..1, got {args.water:g}")
     hr = override(cfg.heat_release, c1=args.c1, c2=args.c2, vcr_frac=vcr, qin_j=args.qin,
