@@ -40,6 +40,19 @@ def finite_float(text: str) -> float:
     return value
 
 
+def check_output_file(option: str, given, target=None) -> None:
+    """Refuse, before the work, an output the command could not write: ``target``
+    (default ``given``, the path as the user gave it to ``option``) is a directory,
+    or the directory it goes in does not exist."""
+    from pathlib import Path
+
+    target = Path(given if target is None else target)
+    if target.is_dir():
+        raise UsageError(f"{option} {given}: {target} is a directory")
+    if not target.parent.is_dir():
+        raise UsageError(f"{option} {given}: no directory {target.parent}")
+
+
 def _int(text: str) -> int:
     try:
         return int(text)

@@ -54,7 +54,14 @@ def _import_can():
 
 can = _import_can()
 
-from ionspark import UsageError, finite_float, positive_float, positive_int, seed_int  # noqa: E402
+from ionspark import (  # noqa: E402
+    UsageError,
+    check_output_file,
+    finite_float,
+    positive_float,
+    positive_int,
+    seed_int,
+)
 
 ROLES = ("recorder", "testcell", "host", "ecu", "plant")  # start order: plant last
 #: [plant] keys that a scenario sets elsewhere (one place for each fact).
@@ -996,9 +1003,7 @@ def cmd_calibrate_map(args: argparse.Namespace):
     check_request(args.preset, args.margin)  # before the progress bar and the searches
 
     out = Path(args.out)
-    if out.is_dir() or not out.parent.is_dir():  # before minutes of MBT searches
-        raise UsageError(f"--out {out}: " + ("is a directory" if out.is_dir()
-                                             else f"no directory {out.parent}"))
+    check_output_file("--out", out)  # before minutes of MBT searches
 
     bar = Progress(len(DEFAULT_RPM) * len(DEFAULT_MAP_KPA), not args.json)
     table = calibrate_map(preset=args.preset, margin_deg=args.margin,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ionspark import UsageError, finite_float, seed_int
+from ionspark import UsageError, check_output_file, finite_float, seed_int
 from plant.combustion import MIN_BURN_ANGLE_DEG
 from plant.engine import (
     Cycle,
@@ -160,9 +160,7 @@ def check_plot_option(option: str, path: str | None) -> None:
         check_figure_path(path)
     except ValueError as exc:
         raise UsageError(f"{option} {exc}") from None
-    parent = Path(path).parent
-    if not parent.is_dir():
-        raise UsageError(f"{option} {path}: no directory {parent}")
+    check_output_file(option, path)
 
 
 def cycle_csv_paths(path: str) -> tuple[Path, Path]:
@@ -171,11 +169,7 @@ def cycle_csv_paths(path: str) -> tuple[Path, Path]:
     trace_path = Path(path)
     daq_path = trace_path.with_name(trace_path.stem + "_daq" + (trace_path.suffix or ".csv"))
     for target in (trace_path, daq_path):
-        if target.is_dir():
-            raise UsageError(f"--csv {path}: {target} is a directory")
-        parent = target.parent
-        if not parent.is_dir():
-            raise UsageError(f"--csv {path}: no directory {parent}")
+        check_output_file("--csv", path, target)
     return trace_path, daq_path
 
 
