@@ -158,6 +158,11 @@ class Contract:
             return self.db.get_message_by_name(name_or_id)
         return self.db.get_message_by_frame_id(name_or_id)
 
+    def signal_range(self, message: str, signal: str) -> tuple[float, float]:
+        """The physical range [minimum, maximum] the DBC gives ``message.signal``."""
+        s = self.message(message).get_signal_by_name(signal)
+        return float(s.minimum), float(s.maximum)
+
     def buffer(self, kind: str, classic: bool | None = None) -> BufferSpec:
         """The buffer message of ``kind`` for this variant (or the one named by ``classic``)."""
         want = self.classic if classic is None else classic

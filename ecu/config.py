@@ -9,8 +9,7 @@ def dbc_range(signal: str) -> tuple[float, float]:
     """The range of an ``EcuSpark`` signal in the DBC, deg (what the ECU can report)."""
     from dbc import load_contract
 
-    s = load_contract(None).message("EcuSpark").get_signal_by_name(signal)
-    return float(s.minimum), float(s.maximum)
+    return load_contract(None).signal_range("EcuSpark", signal)
 
 
 @dataclass(frozen=True)

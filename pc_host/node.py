@@ -284,9 +284,8 @@ class HostNode(NodeBase):
         """The DBC's ranges of HostReference's values (what is sent is clamped
         to them: it is a report, not a command; a calibration's max_trim_deg is
         checked against ReferenceTrim's when it is read)."""
-        msg = self.rx.contract.message("HostReference")
-        return {s.name: (float(s.minimum), float(s.maximum)) for s in msg.signals
-                if s.name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
+        return {name: self.rx.contract.signal_range("HostReference", name)
+                for name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
 
     def _reference_report(self, cyc: _Cycle) -> list:
         """``HostReference``: what the controller held this cycle's PPP to

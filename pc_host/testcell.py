@@ -50,19 +50,17 @@ class CellState:
                 raise ValueError(f"{key} = {value!r} is outside {lo:g}..{hi:g}")
 
 
-def _signal(message: str, signal: str):
+def _range(message: str, signal: str) -> tuple[float, float]:
     from dbc import load_contract
 
-    return load_contract(None).message(message).get_signal_by_name(signal)
-
-
-def _range(message: str, signal: str) -> tuple[float, float]:
-    s = _signal(message, signal)
-    return float(s.minimum), float(s.maximum)
+    return load_contract(None).signal_range(message, signal)
 
 
 def _choices(message: str, signal: str) -> list[str]:
-    return [str(v) for v in _signal(message, signal).choices.values()]
+    from dbc import load_contract
+
+    sig = load_contract(None).message(message).get_signal_by_name(signal)
+    return [str(v) for v in sig.choices.values()]
 
 
 @dataclass(frozen=True)

@@ -152,8 +152,7 @@ def _is_int(x) -> bool:
 def _reference_trim_max() -> float:
     from dbc import load_contract
 
-    sig = load_contract(None).message("HostReference").get_signal_by_name("ReferenceTrim")
-    return float(sig.maximum)
+    return load_contract(None).signal_range("HostReference", "ReferenceTrim")[1]
 
 
 @dataclass(frozen=True)
