@@ -25,6 +25,16 @@ def decoded(frames, name):
     return [r.signals for r in rx if r is not None and r.ok and r.name == name]
 
 
+def answer(plant, state, now=0.0):
+    """The made-up ECU's spark and host's correction for one EngineState, fed to the
+    plant; what the plant sends back (its buffers, the next EngineState)."""
+    key = {"Cylinder": int(state["Cylinder"]), "Cycle": int(state["Cycle"])}
+    return (plant.on_frame(ENC.encode("EcuSpark", {
+        **key, "SparkAdvance": 20.0, "Correction": 0.0}), now)
+        + plant.on_frame(ENC.encode("HostCorrection", {
+            **key, "Correction": 0.0, "PppEstimate": 16.0, "EstimateStatus": "ok"}), now))
+
+
 class Loop:
     """A lockstep plant whose ECU and host answer at once. A ``prompt`` test cell sees
     each plant frame as it is sent; otherwise only when the test calls
@@ -54,13 +64,7 @@ class Loop:
             self.cell_catches_up()
         for s in decoded(frames, "EngineState"):
             self.states.append(s)
-            key = {"Cylinder": int(s["Cylinder"]), "Cycle": int(s["Cycle"])}
-            spark = self.plant.on_frame(ENC.encode("EcuSpark", {
-                **key, "SparkAdvance": 20.0, "Correction": 0.0}), self.now)
-            answer = self.plant.on_frame(ENC.encode("HostCorrection", {
-                **key, "Correction": 0.0, "PppEstimate": 16.0, "EstimateStatus": "ok"}),
-                self.now)
-            self.take(spark + answer)
+            self.take(answer(self.plant, s, self.now))
 
     def cell_catches_up(self):
         frames, self.to_cell = self.to_cell, []
@@ -185,20 +189,16 @@ def test_a_test_cell_that_joins_late_is_not_waited_for():
     plant = PlantNode(PlantNodeConfig(cycles=12))  # no peers: it starts alone
     answered = []
 
-    def answer(frames):
+    def answer_all(frames):
+        out = []
         for s in decoded(frames, "EngineState"):
-            key = {"Cylinder": int(s["Cylinder"]), "Cycle": int(s["Cycle"])}
-            answered.append(key["Cycle"])
-            return (plant.on_frame(ENC.encode("EcuSpark", {
-                **key, "SparkAdvance": 20.0, "Correction": 0.0}), 0.0)
-                + plant.on_frame(ENC.encode("HostCorrection", {
-                    **key, "Correction": 0.0, "PppEstimate": 16.0,
-                    "EstimateStatus": "ok"}), 0.0))
-        return []
+            answered.append(int(s["Cycle"]))
+            out += answer(plant, s)
+        return out
 
     frames = plant.start(0.0)
     for _ in range(3):  # cycles 0..2 without a test cell
-        frames = answer(frames)
+        frames = answer_all(frames)
     cell = TestCellNode(CellState(), [Step(cycle=1, water=1.0), Step(cycle=4, water=0.0)])
     for m in cell.start(0.1):  # announces cycle 1: already behind the engine
         frames += plant.on_frame(m, 0.1)
@@ -207,7 +207,7 @@ def test_a_test_cell_that_joins_late_is_not_waited_for():
         frames += plant.on_frame(m, 0.2)
     assert plant.late_steps == 1
     while frames:
-        frames = answer(frames)
+        frames = answer_all(frames)
     assert answered == list(range(12))
     assert plant.finished and plant.step_holds == plant.step_timeouts == 0
 
