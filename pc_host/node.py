@@ -93,7 +93,7 @@ class HostNode(NodeBase):
         options = ({"calibration": load_trim_calibration(config.trim_calibration)}
                    if config.trim_calibration else {})
         self.controller = get_controller(config.controller, config.gain, **options)
-        self._report_limits = self._check_reference_report()
+        self._report_limits = self._reference_report_limits()
         # the feature windows on the DBC's ion buffer angles (checked here, once)
         self._thermal = (ThermalWindows.on(self.rx.contract.buffer("ion", classic=classic)
                                            .angles())
@@ -280,10 +280,10 @@ class HostNode(NodeBase):
         self.latency_ms.append((self.perf() - t_rx) * 1e3)
         return [msg, *self._reference_report(cyc)]
 
-    def _check_reference_report(self) -> dict[str, tuple[float, float]]:
-        """The DBC's ranges of HostReference's values (what is sent is clamped
-        to them: it is a report, not a command; a calibration's max_trim_deg is
-        checked against ReferenceTrim's when it is read)."""
+    def _reference_report_limits(self) -> dict[str, tuple[float, float]]:
+        """The DBC's ranges of HostReference's values: what is sent is clamped to
+        them (it is a report, not a command; a calibration's max_trim_deg is
+        checked against ReferenceTrim's when the calibration is read)."""
         return {name: self.rx.contract.signal_range("HostReference", name)
                 for name in ("PppReferenceUsed", "ReferenceTrim", "TrimCycles")}
 
