@@ -110,6 +110,8 @@ def load(args: argparse.Namespace):
 
 def make_node(role: str, sc, configs: dict, classic: bool, out_dir: Path | None,
               channel: str, peers: tuple[str, ...]):
+    # every node rejects frames about cylinders the run does not have
+    cylinders = configs["plant"].monitored_cylinders()
     if role == "plant":
         from plant.node import PlantNode
 
@@ -117,19 +119,19 @@ def make_node(role: str, sc, configs: dict, classic: bool, out_dir: Path | None,
     if role == "ecu":
         from ecu.node import EcuNode
 
-        return EcuNode(configs["ecu"], sc.pace, classic)
+        return EcuNode(configs["ecu"], sc.pace, classic, cylinders=cylinders)
     if role == "host":
         from pc_host.node import HostNode
 
-        return HostNode(configs["host"], classic, pace=sc.pace)
+        return HostNode(configs["host"], classic, pace=sc.pace, cylinders=cylinders)
     if role == "testcell":
         from pc_host.testcell import TestCellNode
 
-        return TestCellNode(sc.testcell, list(sc.timeline), classic)
+        return TestCellNode(sc.testcell, list(sc.timeline), classic, cylinders=cylinders)
     if role == "recorder":
         from pc_host.recorder import RecorderNode
 
-        return RecorderNode(out_dir, classic, channel=channel)
+        return RecorderNode(out_dir, classic, channel=channel, cylinders=cylinders)
     raise UsageError(f"unknown node {role!r}")
 
 

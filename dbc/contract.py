@@ -10,6 +10,9 @@ Roles come from the DBC's own attributes, not from Python tables:
 * ``SendTrigger`` ("Cyclic"/"Combustion") and ``GenMsgCycleTime`` give the
   schedule used by the bus-load calculation.
 * ``GenSigStartValue`` marks the signals an encoder may leave out.
+* A buffer's own E2E (``AliveCounter`` and ``BufferCrc``) is either in its
+  segments (CAN FD: spare bytes) or in a check message whose ``BufferCheckOf``
+  names the buffer message (classic).
 
 Both bus variants live in one file. ``load_database(classic)`` returns the
 messages of one variant (the other variant's buffer messages removed, so a
@@ -32,12 +35,15 @@ DBC_PATH = Path(__file__).with_name("ionspark.dbc")
 
 #: Signal names the contract relies on (names, never positions).
 CYLINDER = "Cylinder"
+#: The message that carries the engine's present cycle (the crank trigger of a combustion).
+ENGINE_STATE = "EngineState"
 CYCLE_SIGNALS = ("Cycle", "CycleLow")
 #: Cycle numbers of the test cell's commands: on the bus modulo their field, like the cycle
 #: counter, but not the cycle of the frame itself.
 COMMAND_CYCLE_SIGNALS = ("FromCycle", "NextStepCycle")
 CRC = "Crc"
 COUNTER = "AliveCounter"
+BUFFER_CRC = "BufferCrc"
 BUFFER_KINDS = ("ion", "pressure")
 
 
@@ -67,11 +73,15 @@ def load_database(classic: bool | None = False) -> Database:
     full = _full_database()
     if classic is None:
         return full
-    keep = [
-        m
-        for m in full.messages
-        if _attribute(full, m, "BufferKind") == "none" or m.is_fd != classic
-    ]
+    buffers = {m.name: m for m in full.messages if _attribute(full, m, "BufferKind") != "none"}
+
+    def in_variant(m: Message) -> bool:
+        if m.name in buffers:
+            return m.is_fd != classic
+        checked = _attribute(full, m, "BufferCheckOf")
+        return not checked or buffers[str(checked)].is_fd != classic
+
+    keep = [m for m in full.messages if in_variant(m)]
     return Database(
         messages=keep,
         nodes=full.nodes,
@@ -83,14 +93,35 @@ def load_database(classic: bool | None = False) -> Database:
 
 
 @dataclass(frozen=True)
+class BufferCheckSpec:
+    """The E2E of a whole buffer: an alive counter and a CRC-32 over its segments.
+
+    ``message`` is None when both signals sit in every segment (CAN FD: the
+    signals are the buffer message's own); else it is the check frame that
+    follows the segments (classic) and carries them, with its own E2E.
+    """
+
+    data_id: int
+    counter: Signal
+    crc: Signal
+    max_delta: int
+    message: Message | None = None
+
+    @property
+    def counter_modulo(self) -> int:
+        return 1 << self.counter.length
+
+
+@dataclass(frozen=True)
 class BufferSpec:
-    """One buffer message: its kind, variant, codec and sample angles."""
+    """One buffer message: its kind, variant, codec, sample angles and E2E check."""
 
     kind: str
     message: Message
     codec: SampleCodec
     angle0: float
     angle_step: float
+    check: BufferCheckSpec
 
     @property
     def name(self) -> str:
@@ -139,14 +170,21 @@ class Contract:
         self.db = load_database(classic)
         full = _full_database()
         self._buffers: dict[int, BufferSpec] = {}
+        self._checks: dict[int, BufferSpec] = {}  # check frame id -> the buffer it checks
         self._e2e: dict[str, E2ESpec] = {}
+        check_of = {str(_attribute(full, m, "BufferCheckOf")): m for m in self.db.messages
+                    if _attribute(full, m, "BufferCheckOf")}
         for m in self.db.messages:
             kind = _attribute(full, m, "BufferKind")
             if kind != "none":
                 codec = SampleCodec(m, CYLINDER, _cycle_name(m))
                 a0 = float(_attribute(full, m, "SampleAngle0"))
                 step = float(_attribute(full, m, "SampleAngleStep"))
-                self._buffers[m.frame_id] = BufferSpec(str(kind), m, codec, a0, step)
+                check = _buffer_check_spec(full, m, check_of.get(m.name))
+                spec = BufferSpec(str(kind), m, codec, a0, step, check)
+                self._buffers[m.frame_id] = spec
+                if check.message is not None:
+                    self._checks[check.message.frame_id] = spec
             names = {s.name for s in m.signals}
             if CRC in names:
                 self._e2e[m.name] = _e2e_spec(full, m)
@@ -173,6 +211,10 @@ class Contract:
 
     def buffer_for_id(self, frame_id: int) -> BufferSpec | None:
         return self._buffers.get(frame_id)
+
+    def buffer_check_for_id(self, frame_id: int) -> BufferSpec | None:
+        """The buffer a check frame (``*ClassicCheck``) belongs to, if it is one."""
+        return self._checks.get(frame_id)
 
     @property
     def buffers(self) -> tuple[BufferSpec, ...]:
@@ -239,6 +281,26 @@ def _cycle_name(message: Message) -> str:
         if any(s.name == name for s in message.signals):
             return name
     raise ValueError(f"{message.name} has no cycle signal")
+
+
+def _buffer_check_spec(db: Database, m: Message, check: Message | None) -> BufferCheckSpec:
+    """Where a buffer's counter and CRC-32 are: in its segments, else in ``check``."""
+    carrier = m if check is None else check
+    names = {s.name for s in carrier.signals}
+    if not {COUNTER, BUFFER_CRC} <= names:
+        raise ValueError(f"{m.name}: no {COUNTER}/{BUFFER_CRC} in the buffer or a check message")
+    counter, crc = carrier.get_signal_by_name(COUNTER), carrier.get_signal_by_name(BUFFER_CRC)
+    if check is None and (counter.start % 8 or counter.length != 4 or crc.start % 8
+                          or crc.length != 32 or counter.multiplexer_ids or crc.multiplexer_ids):
+        raise ValueError(f"{m.name}: an in-segment buffer check needs a 4-bit counter in the low "
+                         "nibble of a byte and a byte-aligned 32-bit CRC in every segment")
+    return BufferCheckSpec(
+        data_id=int(_attribute(db, carrier, "E2EDataID")),
+        counter=counter,
+        crc=crc,
+        max_delta=int(_attribute(db, carrier, "E2EMaxDeltaCounter")),
+        message=check,
+    )
 
 
 def _e2e_spec(db: Database, m: Message) -> E2ESpec:

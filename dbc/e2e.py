@@ -15,13 +15,23 @@ Sender::
 
 Receiver (one Checker per node; it also decodes the unprotected messages)::
 
-    rx = Checker("ECU", faults=faults)
+    rx = Checker("ECU", faults=faults, window=CycleWindow(cylinders=(1, 3)))
     r = rx.check(msg, expect_cycle=k - 1)
     if r is not None and r.ok: use(r.name, r.signals)
 
 ``check`` returns None for frames the node does not subscribe to (the DBC's
 receivers) and for error/remote frames, else an :class:`Rx` whose ``reason``
 is None or one of :data:`dbc.faults.FRAME_REASONS`. It never raises.
+
+The order of the checks is what keeps a bad frame from changing anything:
+length, CRC, decode, then plausibility (the ``window``: a configured cylinder,
+a cycle near the engine's), then the caller's expected cycle, and only then the
+alive counter, so a frame rejected for any reason leaves the counter state as
+it was. The counter of a stream that jumps (a sender that restarted, or a
+forged frame whose CRC matched) is not believed at once: the jump is rejected
+and remembered, and the stream is trusted again only when the next frame
+advances consistently from it (AUTOSAR's E2E state machine in miniature). A
+stream's very first frame is accepted when it is plausible.
 """
 
 from __future__ import annotations
@@ -41,10 +51,12 @@ from .contract import (
     CRC,
     CYCLE_SIGNALS,
     CYLINDER,
+    ENGINE_STATE,
     E2ESpec,
     load_contract,
 )
 from .faults import FaultCounters
+from .plausibility import CycleWindow
 from .scalar_codec import ScalarCodec
 
 SignalValue = float | int | str
@@ -244,11 +256,15 @@ class Checker:
     ``"Recorder"``, case-insensitive) to accept only what the DBC says that node
     receives, or None to accept every message. ``max_delta`` overrides the
     DBC's ``E2EMaxDeltaCounter`` (one int for all, or per message name).
+    ``window``: the node's :class:`~dbc.plausibility.CycleWindow` (its cylinders
+    and the engine's present cycle, which accepted ``EngineState`` frames move
+    on); None checks no plausibility.
 
     Counter state is kept per (message, cylinder). A repeated counter is
     rejected without changing the state; a jump beyond ``max_delta`` is
-    rejected and re-synchronises on the received value (the next consecutive
-    frame passes), so a sender that restarts costs one frame.
+    rejected and remembered: the stream continues if its next frame follows
+    the old counter (the jump was a stray frame) or the remembered one (the
+    sender restarted), so a restart costs one frame and a forged frame none.
     """
 
     def __init__(
@@ -258,6 +274,7 @@ class Checker:
         classic: bool | None = False,
         faults: FaultCounters | None = None,
         max_delta: int | Mapping[str, int] | None = None,
+        window: CycleWindow | None = None,
     ) -> None:
         self.contract = load_contract(classic)
         self.faults = faults if faults is not None else FaultCounters()
@@ -271,7 +288,9 @@ class Checker:
         if not self._subscribed:
             raise ValueError(f"node {node!r} receives no message in the DBC")
         self._max_delta = max_delta
-        self._last: dict[tuple[str, object], int] = {}
+        self.window = window
+        # (message, cylinder) -> [last accepted counter, counter of a jump not yet believed]
+        self._last: dict[tuple[str, object], list] = {}
 
     def subscribed(self) -> frozenset[str]:
         return frozenset(self._subscribed)
@@ -318,28 +337,26 @@ class Checker:
             raw = signals[sig]
             signals[sig] = table.get(raw, raw)
         cylinder = signals.get(CYLINDER)
+        window = self.window
+        if window is not None and cylinder is not None and (
+                not window.cylinder_ok(cylinder) or lay.cycle is not None and not window.cycle_ok(
+                    cylinder, int(signals[lay.cycle]), lay.cycle_bits,
+                    engine=m.name == ENGINE_STATE)):
+            return self._reject("implausible", m.name)
+        if expect_cycle is not None and lay.cycle is not None and not _cycle_ok(
+                expect_cycle, m.name, cylinder, int(signals[lay.cycle]), lay.cycle_bits):
+            return self._reject("unexpected_cycle", m.name)
         if spec is not None:
             reason = self._counter(m.name, cylinder, int(signals[COUNTER]), spec)
             if reason is not None:
                 return self._reject(reason, m.name)
-        if expect_cycle is not None and lay.cycle is not None and not _cycle_ok(
-                expect_cycle, m.name, cylinder, int(signals[lay.cycle]), lay.cycle_bits):
-            return self._reject("unexpected_cycle", m.name)
+        if window is not None and m.name == ENGINE_STATE:
+            window.note_engine(cylinder, int(signals[lay.cycle]), lay.cycle_bits)
         return Rx(m.name, signals)
 
     def _counter(self, name: str, cylinder: object, counter: int, spec: E2ESpec) -> str | None:
-        key = (name, cylinder)
-        last = self._last.get(key)
-        if last is None:
-            self._last[key] = counter
-            return None
-        delta = (counter - last) % spec.counter_modulo
-        if delta == 0:
-            return "repeated_counter"
-        self._last[key] = counter
-        if delta > self._max_delta_for(name, spec):
-            return "stale_counter"
-        return None
+        return alive_counter_step(self._last, (name, cylinder), counter, spec.counter_modulo,
+                                  self._max_delta_for(name, spec))
 
     def _max_delta_for(self, name: str, spec: E2ESpec) -> int:
         if isinstance(self._max_delta, int):
@@ -351,6 +368,32 @@ class Checker:
     def _reject(self, reason: str, name: str | None, label: str | None = None) -> Rx:
         self.faults.count(reason, label or name)
         return Rx(name, None, reason)
+
+
+def alive_counter_step(streams: dict, key: object, counter: int, modulo: int,
+                       max_delta: int) -> str | None:
+    """One frame of the alive-counter stream ``key``: None to accept it (the state
+    in ``streams`` moves on), else the fault reason (``repeated_counter``,
+    ``stale_counter``). ``streams[key]`` is ``[last accepted, jump not yet believed]``.
+
+    A jump is believed only when the stream goes on from it: the frame after a
+    restart follows the jumped-to counter; a stray or forged frame is followed
+    by the real stream, which follows the old one.
+    """
+    state = streams.get(key)
+    if state is None:
+        streams[key] = [counter, None]
+        return None
+    last, jumped = state
+    delta = (counter - last) % modulo
+    if 0 < delta <= max_delta or (jumped is not None
+                                  and 0 < (counter - jumped) % modulo <= max_delta):
+        state[0], state[1] = counter, None
+        return None
+    if delta == 0:
+        return "repeated_counter"
+    state[1] = counter
+    return "stale_counter"
 
 
 def _cycle_ok(

@@ -18,12 +18,14 @@ FRAME_REASONS: tuple[str, ...] = (
     "unknown_id",  # arbitration ID not in the DBC (for this bus variant)
     "bad_length",  # data length differs from the DBC's DLC
     "decode_error",  # cantools could not decode the payload
+    "implausible",  # a cylinder the run does not have, or a cycle outside the window
 )
 #: Rejection reasons of :class:`dbc.buffers.BufferAssembler`.
 BUFFER_REASONS: tuple[str, ...] = (
     "incomplete_buffer",  # a newer cycle (or flush) arrived before all segments
     "duplicate_segment",  # the same segment twice for one cycle: buffer dropped
     "out_of_range",  # segment index (or a value) outside what the DBC defines
+    "bad_buffer_crc",  # the segments do not reproduce the buffer's CRC-32
 )
 REASONS: tuple[str, ...] = FRAME_REASONS + BUFFER_REASONS
 

@@ -22,6 +22,7 @@ from can.interfaces.virtual import VirtualBus, channels_lock
 from dbc.buffers import extend_from_cycle
 from dbc.e2e import Checker, Encoder
 from dbc.faults import FaultCounters
+from dbc.plausibility import CycleWindow
 
 Clock = Callable[[], float]
 
@@ -159,18 +160,15 @@ class Heartbeat:
         self.encoder = encoder
         self.period_s = period_s
         self.start = start
-        self.counter = 0
         self.next_due = start
 
     def frame(self, now: float, state: str, fault_count: int) -> can.Message:
         self.next_due = now + self.period_s
-        msg = self.encoder.encode(self.message, {
+        msg = self.encoder.encode(self.message, {  # the encoder fills counter and CRC
             "NodeState": state,
-            "Counter": self.counter % 256,
             "Uptime": min(now - self.start, 4294967.0),
             "FaultCount": min(fault_count, 65535),
         })
-        self.counter += 1
         return msg
 
 
@@ -180,18 +178,23 @@ class NodeBase:
 
     A subclass sets ``name`` (its launcher role) and ``dbc_node`` (its name in
     the DBC, which decides what its checker accepts), calls ``super().__init__``
-    and implements ``on_frame``/``on_timer``/``summary``.
+    and implements ``on_frame``/``on_timer``/``summary``. ``cylinders`` are the
+    run's (None: any): the checker rejects frames about others, and frames whose
+    cycle is far from the engine's present one (:mod:`dbc.plausibility`).
     """
 
     name = ""
     dbc_node = ""
 
     def __init__(self, classic: bool | None = False, heartbeat_period_s: float = 0.1,
-                 rx_classic: bool | None | str = "same") -> None:
+                 rx_classic: bool | None | str = "same",
+                 cylinders: Iterable[int] | None = None) -> None:
         self.classic = classic
         self.faults = FaultCounters()
+        # what the node knows of the engine: the run's cylinders and its present cycle
+        self.window = CycleWindow(cylinders)
         self.rx = Checker(self.dbc_node, classic=classic if rx_classic == "same" else rx_classic,
-                          faults=self.faults)
+                          faults=self.faults, window=self.window)
         self.enc = Encoder(classic)
         self.timers = Timers()
         self.heartbeat_period_s = heartbeat_period_s

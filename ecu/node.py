@@ -36,8 +36,8 @@ class EcuNode(NodeBase):
     dbc_node = "ECU"
 
     def __init__(self, config: EcuConfig, pace: str = "lockstep", classic: bool = False,
-                 base_map: BaseMap | None = None):
-        super().__init__(classic, config.heartbeat_period_s)
+                 base_map: BaseMap | None = None, cylinders: tuple[int, ...] | None = None):
+        super().__init__(classic, config.heartbeat_period_s, cylinders=cylinders)
         self.cfg = config
         self.pace = pace
         self.logic = SparkLogic(config, base_map or BaseMap.load(config.base_map))

@@ -80,15 +80,15 @@ class HostNode(NodeBase):
     dbc_node = "Host"
 
     def __init__(self, config: HostConfig, classic: bool = False, clock=time.perf_counter,
-                 pace: str = "realtime"):
+                 pace: str = "realtime", cylinders: tuple[int, ...] | None = None):
         config.validate()
-        super().__init__(classic, config.heartbeat_period_s)
+        super().__init__(classic, config.heartbeat_period_s, cylinders=cylinders)
         self.cfg = config
         # In lockstep the segments of a buffer always come, only perhaps slowly
         # on a loaded machine: give up on them only after a dead-peer delay.
         self.buffer_timeout_s = (config.buffer_timeout_s if pace == "realtime"
                                  else max(config.buffer_timeout_s, LOCKSTEP_BUFFER_TIMEOUT_S))
-        self.asm = BufferAssembler(self.faults, classic=classic)
+        self.asm = BufferAssembler(self.faults, classic=classic, window=self.window)
         self.estimators: dict = {}  # one per cylinder: each keeps its own charge history
         options = ({"calibration": load_trim_calibration(config.trim_calibration)}
                    if config.trim_calibration else {})
@@ -205,10 +205,16 @@ class HostNode(NodeBase):
         return cyc
 
     def _note_segment(self, msg, spec, now: float) -> None:
-        """First segment of a buffer: start the timeout that gives up on it."""
+        """First segment of a buffer: start the timeout that gives up on it (not for a
+        check frame, and not for a segment the assembler found implausible)."""
+        if spec is None:
+            return
         try:
             _, cylinder, raw = spec.codec.header(bytes(msg.data))  # not the samples
         except ValueError:
+            return
+        if not (self.window.cylinder_ok(cylinder)
+                and self.window.cycle_ok(cylinder, raw, spec.cycle_signal.length)):
             return
         cyc = self._cycle(cylinder, self._full(cylinder, raw), now)
         key = (cyc.cylinder, cyc.cycle)
@@ -301,7 +307,7 @@ class HostNode(NodeBase):
             return min(max(value, lo), hi)
 
         return [self.enc.encode("HostReference", {
-            "Cylinder": cyc.cylinder, "Cycle": cyc.cycle,
+            "Cylinder": cyc.cylinder, "CycleLow": cyc.cycle,
             "PppReferenceUsed": clamp("PppReferenceUsed", used),
             "ReferenceTrim": clamp("ReferenceTrim", trim), "TrimState": state,
             "TrimCycles": clamp("TrimCycles", averaged)})]

@@ -48,15 +48,16 @@ class RecorderNode(NodeBase):
     dbc_node = "Recorder"
 
     def __init__(self, out_dir: str | Path | None, classic: bool = False, channel: str = "can0",
-                 heartbeat_period_s: float = 0.1, drain_s: float = 0.2):
+                 heartbeat_period_s: float = 0.1, drain_s: float = 0.2,
+                 cylinders: tuple[int, ...] | None = None):
         # it decodes both bus variants: a log may mix FD and classic frames
-        super().__init__(classic, heartbeat_period_s, rx_classic=None)
+        super().__init__(classic, heartbeat_period_s, rx_classic=None, cylinders=cylinders)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.rows: dict[tuple[int, int], dict] = {}
         self.commands: list[tuple[int, dict]] = []  # (from_cycle, TestCellCommand signals)
         self.frames = 0
         self.drain_s = drain_s
-        self._bits = 16
+        self._cycle_fields: dict[str, tuple[str, int] | None] = {}
         self._last: dict[int, int] = {}
         self.log = None
         if self.out_dir is not None:
@@ -99,10 +100,11 @@ class RecorderNode(NodeBase):
             if not self.commands or _differs(self.commands[-1][1], s):
                 self.commands.append(command)
             return []
-        if "Cylinder" not in s or "Cycle" not in s:
+        field = self._cycle_field(name)
+        if "Cylinder" not in s or field is None:
             return []
         cyl = int(s["Cylinder"])
-        row = self._row(cyl, int(s["Cycle"]))
+        row = self._row(cyl, int(s[field[0]]), field[1])
         if name == "EngineState":
             row.update(rpm=s["EngineSpeed"], map_kpa=s["ManifoldPressure"],
                        water_on=int(s["WaterInjection"] > 0))
@@ -128,8 +130,16 @@ class RecorderNode(NodeBase):
                        dtb_deg=math.nan if mis else s["RapidBurnAngle"])
         return []
 
-    def _row(self, cylinder: int, raw: int) -> dict:
-        cycle = extend_cycle(raw, self._last.get(cylinder, raw), self._bits)
+    def _cycle_field(self, name: str) -> tuple[str, int] | None:
+        """(name, width in bits) of a message's cycle signal (16 bits, or the low
+        byte where the E2E fields left no room), None if it has none."""
+        if name not in self._cycle_fields:
+            sig = self.rx.contract.cycle_signal(self.rx.contract.message(name))
+            self._cycle_fields[name] = None if sig is None else (sig.name, sig.length)
+        return self._cycle_fields[name]
+
+    def _row(self, cylinder: int, raw: int, bits: int) -> dict:
+        cycle = extend_cycle(raw, self._last.get(cylinder, raw), bits)
         self._last[cylinder] = max(cycle, self._last.get(cylinder, cycle))
         return self.rows.setdefault((cylinder, cycle), {"cycle": cycle, "cylinder": cylinder})
 

@@ -136,7 +136,7 @@ class OfflineLoop:
         if spark is None:
             raise RuntimeError(f"the ECU did not fire cylinder {cylinder} cycle {cycle}")
         sa = float(spark["SparkAdvance"])
-        self._route(segment_buffer("ion", cylinder, cycle, simulate(sa)), None)
+        self._route(segment_buffer("ion", cylinder, cycle, simulate(sa), counter=cycle), None)
         ans = self.heard.get("HostCorrection")
         if ans is None:
             raise RuntimeError(f"the host did not answer cylinder {cylinder} cycle {cycle}")

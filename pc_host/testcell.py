@@ -91,8 +91,9 @@ class TestCellNode(NodeBase):
     dbc_node = "TestCell"
 
     def __init__(self, initial: CellState, timeline: list[Step], classic: bool = False,
-                 lead_cycles: int = 2, period_s: float = 0.1, heartbeat_period_s: float = 0.1):
-        super().__init__(classic, heartbeat_period_s)
+                 lead_cycles: int = 2, period_s: float = 0.1, heartbeat_period_s: float = 0.1,
+                 cylinders: tuple[int, ...] | None = None):
+        super().__init__(classic, heartbeat_period_s, cylinders=cylinders)
         self.state = initial
         self.timeline = sorted(timeline, key=lambda s: s.cycle)
         self.lead = lead_cycles

@@ -73,6 +73,11 @@ class PlantNodeConfig:
     max_lateness_s: float = 0.002  # real time: later than this is an overrun
     heartbeat_period_s: float = 0.1
 
+    def monitored_cylinders(self) -> tuple[int, ...]:
+        """The cylinders the plant simulates and publishes (the first ``cylinders``
+        of the firing order): every node rejects frames about any other."""
+        return tuple(SAAB_23.firing_order[: self.cylinders])
+
     def validate(self) -> None:
         if not 1 <= self.cylinders <= SAAB_23.cylinders:
             raise ValueError(f"plant: cylinders must be 1-{SAAB_23.cylinders}")
@@ -117,13 +122,14 @@ class PlantNode(NodeBase):
         config.validate()
         if pace not in ("lockstep", "realtime"):
             raise ValueError(f"unknown pace {pace!r} (lockstep, realtime)")
-        super().__init__(classic, config.heartbeat_period_s)
+        super().__init__(classic, config.heartbeat_period_s,
+                         cylinders=config.monitored_cylinders())
         self.cfg = config
         self.pace = pace
         # frames carry the cycle modulo their field; matched once per frame
         self._cycle_modulo = 1 << self.rx.contract.cycle_signal(
             self.rx.contract.message("EcuSpark")).length
-        self.monitored = list(SAAB_23.firing_order[: config.cylinders])
+        self.monitored = list(config.monitored_cylinders())
         self.slot = {c: SAAB_23.firing_order.index(c) for c in self.monitored}
         self.engine = EngineConfig.from_preset(config.preset)
         seeds = np.random.SeedSequence(config.seed).spawn(len(self.monitored))
@@ -344,6 +350,7 @@ class PlantNode(NodeBase):
     def _request(self, ev: _Event, now: float):
         self._apply_pending(ev.cycle, now)
         self.triggered_cycle = max(self.triggered_cycle, ev.cycle)
+        self.window.note_cycle(ev.cylinder, ev.cycle)  # the engine's present cycle: ours
         if self.pace == "lockstep":
             self.timers.set(("spark_timeout", ev.index), now + self.cfg.spark_timeout_s)
         env = self.engine.environment
@@ -385,14 +392,16 @@ class PlantNode(NodeBase):
         r = cycle.result
         self.misfires += r.misfire
         self.published += 1
-        out = segment_buffer("ion", ev.cylinder, ev.cycle, channels.ion_counts, self.classic)
+        # one buffer of each kind per cycle: the cycle is the buffers' alive counter
+        out = segment_buffer("ion", ev.cylinder, ev.cycle, channels.ion_counts, self.classic,
+                             counter=ev.cycle)
         out += segment_buffer("pressure", ev.cylinder, ev.cycle, channels.pressure_counts,
-                              self.classic)
+                              self.classic, counter=ev.cycle)
         out.append(self.enc.encode("PlantTruth", {
-            "Cylinder": ev.cylinder, "Cycle": ev.cycle, "Misfire": int(r.misfire),
+            "Cylinder": ev.cylinder, "CycleLow": ev.cycle, "Misfire": int(r.misfire),
             "PppTrue": _finite(r.ppp_deg), "Imep": r.imep_bar, "BrakeTorque": r.torque_nm}))
         out.append(self.enc.encode("PlantTruthBurn", {
-            "Cylinder": ev.cylinder, "Cycle": ev.cycle, "Mfb50": _finite(r.mfb50_deg),
+            "Cylinder": ev.cylinder, "CycleLow": ev.cycle, "Mfb50": _finite(r.mfb50_deg),
             "FlameDevelopmentAngle": _finite(r.dtd_deg), "RapidBurnAngle": _finite(r.dtb_deg)}))
         if self.pace == "lockstep":
             self.timers.set(("answer_timeout", ev.index), now + self.cfg.answer_timeout_s)

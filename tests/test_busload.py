@@ -27,10 +27,11 @@ def test_fd_frame_bits_hand_computed():
 def test_hand_computed_load_classic_500k():
     r = bus_load(1000, 1, classic=True, bitrate=500_000)
     # per combustion: EngineState, EcuSpark, HostCorrection, HostReference, PlantTruth,
-    # PlantTruthBurn + 2 x 32 classic buffer segments = 70 frames; cyclic: TestCellCommand,
+    # PlantTruthBurn + 2 x (32 classic buffer segments + their check frame) = 72 frames;
+    # cyclic: TestCellCommand,
     # TestCellOperatingPoint and TestCellSchedule 10/s each, EngineTemps 1/s, 5 heartbeats
     # x 10/s = 81 frames/s; every frame 135 bits
-    frames = 70 * 1000 / 120 + 81
+    frames = 72 * 1000 / 120 + 81
     assert r["frames_per_s"] == pytest.approx(frames)
     assert r["bits_per_s"]["nominal"] == pytest.approx(135 * frames)
     assert r["bits_per_s"]["data"] == 0

@@ -31,7 +31,7 @@ DIMENSIONLESS = {
     "CycleLow",
     "FromCycle",
     "Segment",
-    "Counter",
+    "BufferCrc",
     "FaultCount",
     "TrimCycles",
     "NextStepCycle",
@@ -114,17 +114,29 @@ def test_fd_and_classic_buffer_variants():
         load_database().get_message_by_name("IonBufferClassic")
 
 
-def test_control_frames_fit_classic_and_carry_e2e():
-    data_ids = set()
-    for name in CONTROL + ["EngineState", "PlantTruth", "PlantTruthBurn"]:
-        m = FULL.message(name)
-        assert m.length == 8 and not m.is_fd
+def test_every_scalar_frame_fits_classic_and_carries_e2e():
+    """Every message a node acts on or logs is E2E protected: the scalar ones with
+    profile 1 (CRC byte 0, counter in byte 1), each with a Data ID of its own, and
+    the buffers as a whole (their counter and CRC-32 in the FD segments, in a check
+    frame after the classic ones)."""
+    data_ids = []
+    for m in FULL.db.messages:
+        if FULL.buffer_for_id(m.frame_id) is not None:
+            continue
+        assert m.length == 8 and not m.is_fd, m.name
+        spec = FULL.e2e(m.name)
+        assert spec is not None and spec.counter.length == 4 and spec.crc_byte == 0, m.name
+        assert spec.counter.start == 8, m.name
+        data_ids.append(spec.data_id)
+    for b in FULL.buffers:
+        if b.check.message is None:  # a check frame's CRC-32 shares its own Data ID
+            data_ids.append(b.check.data_id)
+        carrier = b.message if b.check.message is None else b.check.message
+        assert b.check.counter in carrier.signals and b.check.crc.length == 32
+        assert (b.check.message is None) == (not b.classic), b.name
+    assert len(set(data_ids)) == len(data_ids)
     for name in CONTROL:
-        spec = FULL.e2e(name)
-        assert spec is not None and spec.counter.length == 4
-        data_ids.add(spec.data_id)
-    assert len(data_ids) == len(CONTROL)
-    assert FULL.e2e("EngineState") is None
+        assert FULL.e2e(name).max_delta == 2
 
 
 def test_priorities_control_before_buffers():
@@ -137,12 +149,9 @@ def test_priorities_control_before_buffers():
     assert len(set(ids.values())) == len(ids)
 
 
-def test_heartbeats_one_id_per_node_with_its_node_id():
-    for node in ["plant", "ECU", "host", "TestCell", "recorder"]:
-        m = FULL.heartbeat(node)
-        nid = m.get_signal_by_name("NodeId")
-        assert nid.choices[int(nid.raw_initial)] == node.lower()
-    assert len({FULL.heartbeat(n).frame_id for n in ["plant", "ecu", "host"]}) == 3
+def test_heartbeats_one_id_per_node():
+    ids = [FULL.heartbeat(n).frame_id for n in ["plant", "ECU", "host", "TestCell", "recorder"]]
+    assert ids == [0x701, 0x702, 0x703, 0x704, 0x705]
 
 
 def test_sample_scaling_and_angles_as_specified():
@@ -162,7 +171,8 @@ def test_physical_counts_inverse_and_clipping(kind):
     clipped = physical_to_counts(kind, np.array([lo - 50, hi + 50, np.nan]))
     assert clipped.tolist() == [0, 4095, 0] and clipped.dtype == np.uint16
     # the scale is the DBC's: a step of one count is the signal's factor
-    sig = FULL.buffer(kind, classic=False).message.signals[-1]
+    sig = next(s for s in FULL.buffer(kind, classic=False).message.signals
+               if s.multiplexer_ids)
     assert np.diff(counts_to_physical(kind, np.array([7, 8])))[0] == pytest.approx(sig.scale)
 
 
@@ -178,11 +188,17 @@ def _counts(rng, edge=None):
 def test_round_trip_through_cantools(kind, classic):
     rng = np.random.default_rng(3)
     counts = _counts(rng)
-    frames = segment_buffer(kind, cylinder=4, cycle=70_001, counts=counts, classic=classic)
+    frames = segment_buffer(kind, cylinder=4, cycle=70_001, counts=counts, classic=classic,
+                            counter=21)
     spec = FULL.buffer(kind, classic=classic)
-    assert len(frames) == spec.n_segments
+    assert len(frames) == spec.n_segments + classic  # classic: the check frame after them
     db = load_database(None)
     physical = np.full(128, np.nan)
+    if classic:
+        check = db.decode_message(frames[-1].arbitration_id, frames[-1].data)
+        assert frames[-1].arbitration_id == spec.check.message.frame_id
+        assert (check["Cylinder"], check["Cycle"], check["AliveCounter"]) == (4, 70_001 % 65536, 5)
+        frames = frames[:-1]
     for f in frames:
         assert f.arbitration_id == spec.message.frame_id
         assert f.is_fd == (not classic) and f.bitrate_switch == (not classic)
@@ -211,6 +227,8 @@ def test_fast_pack_equals_cantools_encode(classic, edge):
         for s in spec.message.signals:
             if s.multiplexer_ids and seg in s.multiplexer_ids:
                 raw[s.name] = int(counts[int(s.name[-3:])])
+        if not classic:  # the buffer's check, filled in after packing
+            raw.update(AliveCounter=0, BufferCrc=0)
         ref = spec.message.encode(raw, scaling=False, strict=True)
         assert packed[k].tobytes() == ref
 
@@ -280,7 +298,7 @@ def test_fast_buffer_decode_equals_cantools(classic, edge):
     rng = np.random.default_rng(13)
     spec = FULL.buffer("pressure", classic=classic)
     counts = _counts(rng, edge)
-    frames = segment_buffer("pressure", 8, 9, counts, classic=classic)
+    frames = segment_buffer("pressure", 8, 9, counts, classic=classic)[: spec.n_segments]
     fast = spec.codec.unpack_buffer([bytes(f.data) for f in frames])
     ref = np.zeros(128, dtype=np.int64)
     for f in frames:
@@ -335,18 +353,53 @@ def test_assembler_incomplete_buffer_when_new_cycle_arrives():
     assert asm.faults.by_message() == {"IonBuffer": {"incomplete_buffer": 1}}
 
 
-def test_assembler_duplicate_segment_drops_buffer_once():
+def test_assembler_duplicate_segment_is_counted_and_spoils_nothing():
     asm = BufferAssembler()
-    f = segment_buffer("pressure", 2, 5, np.zeros(128, np.uint16))
+    f = segment_buffer("pressure", 2, 5, np.zeros(128, np.uint16), counter=5)
     assert asm.feed(f[0]) is None
-    assert asm.feed(f[0]) is None  # duplicate: buffer dropped
-    assert all(asm.feed(x) is None for x in f[1:])
+    assert asm.feed(f[0]) is None  # the same segment again: counted, changes nothing
+    done = [b for x in f[1:] if (b := asm.feed(x)) is not None]
+    assert len(done) == 1 and done[0].cycle == 5
     assert asm.faults["duplicate_segment"] == 1 and asm.faults["incomplete_buffer"] == 0
     # a complete buffer followed by a repeated segment: counted once, not re-emitted
-    g = segment_buffer("pressure", 2, 6, np.zeros(128, np.uint16))
+    g = segment_buffer("pressure", 2, 6, np.zeros(128, np.uint16), counter=6)
     assert [asm.feed(x) is not None for x in g] == [False, False, False, True]
     assert asm.feed(g[1]) is None and asm.feed(g[2]) is None
     assert asm.faults["duplicate_segment"] == 2
+
+
+@pytest.mark.parametrize("classic", VARIANTS)
+def test_a_stray_segment_before_the_real_one_is_outvoted_by_the_buffer_crc(classic):
+    """A forged or stray segment with a plausible header, arriving before the real
+    one, neither spoils the buffer nor gets into it: the CRC picks the real one."""
+    rng = np.random.default_rng(2)
+    counts = _counts(rng)
+    frames = segment_buffer("ion", 1, 7, counts, classic=classic, counter=7)
+    forged = bytearray(frames[1].data)
+    forged[-2] ^= 0x5A  # samples changed, header (segment, cylinder, cycle) kept
+    stray = frames[1].__class__(arbitration_id=frames[1].arbitration_id, data=bytes(forged),
+                                is_fd=frames[1].is_fd)
+    asm = BufferAssembler(classic=classic)
+    done = [b for f in [stray, *frames] if (b := asm.feed(f)) is not None]
+    assert len(done) == 1 and np.array_equal(done[0].counts, counts)
+    assert asm.faults["duplicate_segment"] == 1 and asm.faults["bad_buffer_crc"] == 0
+    # without the real segment the buffer is dropped, never delivered with the stray one
+    asm = BufferAssembler(classic=classic)
+    rest = [f for i, f in enumerate(frames) if i != 1]
+    assert all(asm.feed(f) is None for f in [stray, *rest])
+    assert asm.faults["bad_buffer_crc"] == 1 and asm.completed == 0
+
+
+@pytest.mark.parametrize("classic", VARIANTS)
+def test_a_replayed_buffer_is_rejected_by_its_alive_counter(classic):
+    c = np.zeros(128, np.uint16)
+    asm = BufferAssembler(classic=classic)
+    first = segment_buffer("ion", 1, 3, c, classic=classic, counter=3)
+    assert sum(asm.feed(f) is not None for f in first) == 1
+    # the same counter for another cycle: a replay (or a stuck sender)
+    again = segment_buffer("ion", 1, 4, c, classic=classic, counter=3)
+    assert sum(asm.feed(f) is not None for f in again) == 0
+    assert asm.faults["repeated_counter"] == 1
 
 
 def test_assembler_flush_bad_length_and_undefined_segment():
@@ -376,17 +429,18 @@ def test_classic_cycle_low_byte_is_extended():
     c = np.zeros(128, np.uint16)
     done = [
         b
-        for f in segment_buffer("ion", 1, 1000, c, classic=True)
+        for f in segment_buffer("ion", 1, 1000, c, classic=True, counter=0)
         if (b := asm.feed(f, cycle_hint=1001)) is not None
     ]
     assert done[0].cycle == 1000  # 1000 % 256 = 232, nearest to the hint
     nxt = [
-        b for f in segment_buffer("ion", 1, 1001, c, classic=True) if (b := asm.feed(f)) is not None
+        b for f in segment_buffer("ion", 1, 1001, c, classic=True, counter=1)[:-1]
+        if (b := asm.feed(f)) is not None
     ]
-    assert nxt[0].cycle == 1001  # extended from the previous buffer without a hint
+    assert not nxt and asm.pending == 1  # a classic buffer waits for its check frame
 
 
 def test_assembler_ignores_other_frames():
     asm = BufferAssembler()
-    msg = segment_buffer("ion", 1, 1, np.zeros(128, np.uint16), classic=True)[0]
-    assert not asm.accepts(msg) and asm.feed(msg) is None and asm.faults.total == 0
+    for msg in segment_buffer("ion", 1, 1, np.zeros(128, np.uint16), classic=True)[::32]:
+        assert not asm.accepts(msg) and asm.feed(msg) is None and asm.faults.total == 0

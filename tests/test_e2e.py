@@ -171,9 +171,9 @@ def test_encoder_defaults_required_and_unknown_signals():
     with pytest.raises(Exception):  # noqa: B017 - outside the DBC's range
         enc.encode("EcuSpark", {"Cylinder": 1, "Cycle": 1, "SparkAdvance": 75, "Correction": 0})
     hb = Checker("Recorder").check(
-        enc.encode("HeartbeatEcu", {"NodeState": "running", "Counter": 3, "Uptime": 1.5})
+        enc.encode("HeartbeatEcu", {"NodeState": "running", "Uptime": 1.5})
     )
-    assert hb.ok and hb.signals["NodeId"] == "ecu" and hb.signals["FaultCount"] == 0
+    assert hb.ok and hb.signals["NodeState"] == "running" and hb.signals["FaultCount"] == 0
 
 
 def test_counters_are_per_message_and_cylinder():
@@ -257,6 +257,7 @@ def test_each_rejection_reason_is_reported_and_counted():
         "unknown_id": 2,
         "bad_length": 1,
         "decode_error": 1,
+        "implausible": 0,
     }
     assert faults.by_message()["HostCorrection"]["unexpected_cycle"] == 2
     assert faults.by_message()["0x7FF"] == {"unknown_id": 1}
@@ -413,3 +414,47 @@ def test_scalar_codec_is_bit_exact_with_cantools_on_every_scalar_message():
             values = _random_values(m, rng)
             assert codec.encode(values) == m.encode(values, scaling=True, strict=True), m.name
     assert covered >= 10
+
+
+# --------------------------------------------------------------------------- resync, plausibility
+def test_a_forged_frame_with_a_matching_crc_does_not_move_the_counter():
+    """A stray frame whose CRC happens to match (1 in 256) jumps the counter: it is
+    rejected and the real stream goes on undisturbed; a sender that really restarted
+    is believed from its second frame, once its new counter has advanced."""
+    enc, rx = Encoder(), Checker("ECU")
+    assert all(rx.check(enc.encode("HostCorrection", _host(k))).ok for k in range(5))
+    forged = Encoder()
+    forged.encode("HostCorrection", {**_host(5), "AliveCounter": 12})
+    assert rx.check(forged.encode("HostCorrection", _host(5))).reason == "stale_counter"
+    assert rx.check(enc.encode("HostCorrection", _host(5))).ok  # the real one: no loss
+    assert rx.check(enc.encode("HostCorrection", _host(6))).ok
+    restarted = Encoder()  # counters from 0 again
+    assert rx.check(restarted.encode("HostCorrection", _host(7))).reason == "stale_counter"
+    assert rx.check(restarted.encode("HostCorrection", _host(8))).ok
+    assert rx.faults["stale_counter"] == 2 and rx.faults.total == 2
+
+
+def test_frames_about_another_engine_are_implausible_and_change_nothing():
+    from dbc.plausibility import CycleWindow
+
+    window = CycleWindow(cylinders=(1,))
+    enc, rx = Encoder(), Checker("Host", window=window)
+
+    def state(cyl, cycle, sender=enc):
+        return sender.encode("EngineState", {"Cylinder": cyl, "Cycle": cycle, "EngineSpeed": 1500,
+                                          "ManifoldPressure": 55.0, "WaterInjection": 0.0})
+
+    assert rx.check(state(1, 100)).ok and window.present(1) == 100
+    stray = Encoder()  # another sender: its counters are its own
+    assert rx.check(state(5, 100, stray)).reason == "implausible"  # a cylinder not in the run
+    assert rx.check(state(1, 8824, stray)).reason == "implausible"  # far ahead: not the engine
+    assert rx.check(state(1, 99, stray)).reason == "implausible"  # the engine never goes back
+    assert window.present(1) == 100
+    spark = {"Cylinder": 1, "SparkAdvance": 20.0, "Correction": 0.0}
+    assert rx.check(enc.encode("EcuSpark", {**spark, "Cycle": 100})).ok
+    assert rx.check(stray.encode("EcuSpark", {**spark, "Cycle": 65535})).reason == "implausible"
+    assert rx.check(enc.encode("EcuSpark", {**spark, "Cycle": 101})).ok  # the counter went on
+    assert rx.check(state(1, 103)).ok and window.present(1) == 103  # lost frames: fine
+    assert rx.faults["implausible"] == 4 and rx.faults.total == 4
+    assert rx.faults.by_message() == {"EngineState": {"implausible": 3},
+                                      "EcuSpark": {"implausible": 1}}

@@ -17,12 +17,16 @@ from pc_host.testcell import CellState, Step, TestCellNode
 from plant.node import PlantNode, PlantNodeConfig
 
 ENC = Encoder()
-READ = Checker("Recorder", classic=None)
+E2E_FIELDS = ("Crc", "AliveCounter")
 
 
 def decoded(frames, name):
-    rx = [READ.check(m) for m in frames]
-    return [r.signals for r in rx if r is not None and r.ok and r.name == name]
+    """The signals of the ``name`` frames among ``frames`` (their E2E fields aside),
+    read by a checker of their own: each batch is checked, not the tests' order."""
+    read = Checker("Recorder", classic=None)
+    rx = [read.check(m) for m in frames]
+    return [{k: v for k, v in r.signals.items() if k not in E2E_FIELDS}
+            for r in rx if r is not None and r.ok and r.name == name]
 
 
 def answer(plant, state, now=0.0):
@@ -217,10 +221,14 @@ def test_a_restarted_test_cell_is_waited_for_again_once_it_has_seen_the_engine()
     plant = loop.plant
     assert plant.cell_follows
     loop.feed(loop.cell.on_timer(0.1))  # its repeat: "I have seen the engine"
-    # ... it restarts: its first schedule says it has not seen the engine since
+    # ... it restarts: its schedules say it has not seen the engine since. Its alive
+    # counters start again, so the plant believes it from its second frame on (E2E resync)
     fresh = TestCellNode(CellState(), [Step(cycle=100, water=1.0)])
     for m in fresh.start(0.2):
         plant.on_frame(m, 0.2)
+    assert plant.cell_follows and plant.faults["stale_counter"] >= 1
+    for m in fresh.on_timer(0.35):  # its first repeat
+        plant.on_frame(m, 0.35)
     assert not plant.cell_follows
     fresh.engine_seen = True  # it saw an EngineState
     for m in fresh.on_timer(0.5):
@@ -234,7 +242,9 @@ def test_a_repeat_is_dated_no_earlier_than_the_engine_cycle_the_test_cell_saw():
     (from 4 it would read as 936 cycles ahead, a change still to come)."""
     cell = TestCellNode(CellState(), [Step(cycle=4, controller=True)])
     cell.start(0.0)
-    for k in (2, 30_000, 60_000, 64_600):  # the engine runs on (extended step by step)
+    # the engine runs on (a cycle in eight of each cylinder's EngineStates arrives, the
+    # others are lost: an EngineState more than 16 cycles ahead would be implausible)
+    for k in range(0, 64_601, 8):
         cell.on_frame(ENC.encode("EngineState", {
             "Cylinder": 1, "Cycle": k, "EngineSpeed": 1500.0, "ManifoldPressure": 55.0,
             "WaterInjection": 0.0}), 0.0)

@@ -70,7 +70,11 @@ def test_bad_crc_and_stale_counter_change_nothing_in_the_ecu():
     assert ecu.logic.state(1).target_correction_deg == pytest.approx(3.0)  # the good one
     old = ENC.encode("HostCorrection", {"Cylinder": 1, "Cycle": 40, "Correction": 7.0,
                                         "PppEstimate": 20.0, "EstimateStatus": "ok"})
-    ecu.on_frame(old, 0.05)
+    ecu.on_frame(old, 0.05)  # 40 cycles ahead of the engine: not about this engine
+    assert ecu.faults["implausible"] == 1
+    ahead = ENC.encode("HostCorrection", {"Cylinder": 1, "Cycle": 1, "Correction": 7.0,
+                                          "PppEstimate": 20.0, "EstimateStatus": "ok"})
+    ecu.on_frame(ahead, 0.06)  # plausible, but not the cycle the ECU waits for
     assert ecu.faults["unexpected_cycle"] == 1
     nxt = ENC.encode("EngineState", {"Cylinder": 1, "Cycle": 1, "EngineSpeed": 2000.0,
                                     "ManifoldPressure": 50.0})

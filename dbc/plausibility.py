@@ -1,0 +1,89 @@
+"""Plausibility at the edge of a node: is this frame about an engine we are running?
+
+E2E (CRC and alive counter, :mod:`dbc.e2e`) tells a frame that was corrupted or
+forged at random from one its sender meant. It cannot tell a well-formed frame
+about the wrong engine: a cylinder the run does not have, or a cycle far from
+the one the engine is at (a replay, a stray node on a shared bench bus, a
+random payload whose CRC happened to match, 1 in 256). :class:`CycleWindow`
+is what a node knows about the engine to reject those:
+
+* the **cylinders** of the run (None: any the DBC can carry);
+* the engine's **present cycle** per cylinder, learnt from the accepted
+  ``EngineState`` frames (the plant, which makes them, tells it directly);
+* a **window** around it: a frame about cylinder *c* may carry a cycle from
+  ``behind`` cycles before the present one to ``ahead`` after it; an
+  ``EngineState`` may only move the engine forward, by at most
+  ``engine_ahead`` cycles (a few lost frames), never back.
+
+Until the first ``EngineState`` there is no present cycle and every cycle is
+plausible: a node that starts before the plant has nothing to compare with.
+Cycle fields are read modulo their width (16 bits, or the low byte in classic
+buffers and the truth frames) and extended to the cycle nearest the present one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from .buffers import extend_cycle
+
+#: Cycles a frame may lag the engine's present cycle of its cylinder: a host
+#: answer or a truth frame comes within a cycle or two; a late one on a loaded
+#: machine somewhat later.
+BEHIND = 8
+#: Cycles a frame may lead it (the other cylinders' counters run a cycle apart).
+AHEAD = 1
+#: How far one ``EngineState`` may move the engine on (frames lost below the node).
+ENGINE_AHEAD = 16
+
+
+class CycleWindow:
+    """The cylinders of the run and the engine's present cycle, per cylinder."""
+
+    def __init__(self, cylinders: Iterable[int] | None = None, behind: int = BEHIND,
+                 ahead: int = AHEAD, engine_ahead: int = ENGINE_AHEAD) -> None:
+        self.cylinders = None if cylinders is None else frozenset(int(c) for c in cylinders)
+        if self.cylinders is not None and not self.cylinders:
+            raise ValueError("a run has at least one cylinder")
+        self.behind, self.ahead, self.engine_ahead = behind, ahead, engine_ahead
+        self._present: dict[int, int] = {}
+        self._newest: int | None = None
+
+    def cylinder_ok(self, cylinder: object) -> bool:
+        return self.cylinders is None or cylinder in self.cylinders
+
+    def present(self, cylinder: int) -> int | None:
+        """The engine's present cycle of ``cylinder`` (its latest ``EngineState``),
+        else the newest of any cylinder, else None (no ``EngineState`` yet)."""
+        return self._present.get(cylinder, self._newest)
+
+    def extend(self, cylinder: int, raw: int, bits: int) -> int | None:
+        """``raw`` (a cycle modulo ``2**bits``) as the cycle nearest the present one."""
+        ref = self.present(cylinder)
+        return None if ref is None else extend_cycle(raw, ref, bits)
+
+    def cycle_ok(self, cylinder: int, raw: int, bits: int, engine: bool = False) -> bool:
+        """Whether a frame of ``cylinder`` carrying cycle ``raw`` is inside the window
+        (``engine``: the frame is an ``EngineState``, which may only move forward)."""
+        ref = self.present(cylinder)
+        if ref is None:
+            return True
+        cycle = extend_cycle(raw, ref, bits)
+        if engine and cylinder in self._present:
+            return ref <= cycle <= ref + self.engine_ahead
+        if engine:  # a cylinder's first EngineState: near the other cylinders' cycles
+            return ref - self.behind <= cycle <= ref + self.engine_ahead
+        return ref - self.behind <= cycle <= ref + self.ahead
+
+    def note_engine(self, cylinder: int, raw: int, bits: int) -> int:
+        """Record an accepted ``EngineState`` (or, in the plant, a triggered cycle);
+        returns the full cycle number."""
+        ref = self.present(cylinder)
+        cycle = raw if ref is None else extend_cycle(raw, ref, bits)
+        self.note_cycle(cylinder, cycle)
+        return cycle
+
+    def note_cycle(self, cylinder: int, cycle: int) -> None:
+        """Record the engine's present cycle of ``cylinder`` as a full number."""
+        self._present[cylinder] = max(cycle, self._present.get(cylinder, cycle))
+        self._newest = cycle if self._newest is None else max(self._newest, cycle)
