@@ -185,6 +185,9 @@ class Buffer:
 #: Different payloads kept for one segment slot of one buffer: the real one and a
 #: stray or forged one that arrived first. The buffer's CRC tells them apart.
 CANDIDATES_PER_SEGMENT = 2
+#: Buffers of one kind and cylinder open at once (for different cycles): a real one, a
+#: late one, strays. Opening one more gives up the oldest (``incomplete_buffer``).
+OPEN_BUFFERS = 3
 
 
 @dataclass
@@ -218,11 +221,14 @@ class BufferAssembler:
       buffer completed). The same bytes change nothing; different bytes are kept
       beside the first (up to :data:`CANDIDATES_PER_SEGMENT`), and the CRC
       decides which belong to the buffer, so a stray segment never spoils it;
-    * ``bad_buffer_crc``: no combination of the segments reproduces the CRC:
-      the buffer is dropped; ``bad_crc`` / ``stale_counter`` / ``repeated_counter``:
+    * ``bad_buffer_crc``: no combination of the segments kept reproduces the CRC
+      (counted once; the buffer waits for the real segment until a newer buffer
+      completes); ``bad_crc`` / ``stale_counter`` / ``repeated_counter``:
       a check frame's own E2E, or the buffer's counter;
-    * ``incomplete_buffer``: a frame of a newer cycle arrives, or :meth:`flush`
-      is called, while the old one still misses segments (or its check).
+    * ``incomplete_buffer``: the buffer of a newer cycle completes, more than
+      :data:`OPEN_BUFFERS` are open, or :meth:`flush` is called, while an older one
+      still misses segments (or its check). A stray frame for another cycle opens a
+      buffer of its own, so it never spoils the one being assembled.
 
     ``classic``: the variant to accept (False = CAN FD, True = classic, None =
     both). Classic frames carry only the low byte of the cycle; pass
@@ -238,24 +244,28 @@ class BufferAssembler:
         self.contract: Contract = load_contract(classic)
         self.window = window
         self.completed = 0
-        self._partial: dict[tuple[str, int], _Partial] = {}
-        self._done: dict[tuple[str, int], list[int | bool]] = {}  # [cycle_raw, dup counted]
+        # (message, cylinder) -> cycle_raw -> the buffer being assembled: a stray frame
+        # for another cycle opens one of its own instead of spoiling the real one
+        self._partial: dict[tuple[str, int], dict[int, _Partial]] = {}
+        # (message, cylinder) -> cycle_raw -> duplicate counted, for the latest buffers done
+        self._done: dict[tuple[str, int], dict[int, bool]] = {}
         self._last_cycle: dict[tuple[str, int], int] = {}  # last full cycle yielded
         self._counters: dict[tuple[str, int], list] = {}  # alive-counter streams of buffers
         self._check_rx = None
 
     def accepts(self, msg: can.Message) -> bool:
         """True if ``msg`` is a buffer frame (or a buffer's check frame) of this variant."""
-        return (self.contract.buffer_for_id(msg.arbitration_id) is not None
-                or self.contract.buffer_check_for_id(msg.arbitration_id) is not None)
+        return not msg.is_extended_id and (
+            self.contract.buffer_for_id(msg.arbitration_id) is not None
+            or self.contract.buffer_check_for_id(msg.arbitration_id) is not None)
 
     @property
     def pending(self) -> int:
         """Buffers started and not yet complete."""
-        return len(self._partial)
+        return sum(len(parts) for parts in self._partial.values())
 
     def feed(self, msg: can.Message, cycle_hint: int | None = None) -> Buffer | None:
-        if msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame or msg.is_remote_frame or not self.accepts(msg):
             return None
         spec = self.contract.buffer_for_id(msg.arbitration_id)
         if spec is None:
@@ -315,20 +325,24 @@ class BufferAssembler:
     def _part(self, spec: BufferSpec, cylinder: int, cycle_raw: int) -> _Partial | None:
         """The buffer being assembled for this frame's combustion (None: it is done)."""
         key = (spec.name, cylinder)
-        done = self._done.get(key)
-        if done is not None and done[0] == cycle_raw:
-            if not done[1]:
+        done = self._done.get(key, {})
+        if cycle_raw in done:
+            if not done[cycle_raw]:
                 self.faults.count("duplicate_segment", spec.name)
-                done[1] = True
+                done[cycle_raw] = True
             return None
-        part = self._partial.get(key)
-        if part is not None and part.cycle_raw != cycle_raw:
-            if not part.failed:
-                self.faults.count("incomplete_buffer", spec.name)
-            part = None
+        parts = self._partial.setdefault(key, {})
+        part = parts.get(cycle_raw)
         if part is None:
-            part = self._partial[key] = _Partial(spec, cycle_raw, {})
+            if len(parts) >= OPEN_BUFFERS:  # the oldest opened will not complete now
+                self._drop(parts, next(iter(parts)))
+            part = parts[cycle_raw] = _Partial(spec, cycle_raw, {})
         return part
+
+    def _drop(self, parts: dict[int, _Partial], cycle_raw: int) -> None:
+        part = parts.pop(cycle_raw)
+        if not part.failed:
+            self.faults.count("incomplete_buffer", part.spec.name)
 
     def _complete(self, spec: BufferSpec, cylinder: int, part: _Partial,
                   cycle_hint: int | None) -> Buffer | None:
@@ -337,12 +351,11 @@ class BufferAssembler:
             return None
         found = self._verified(spec, part)
         if found is None:
+            # A stray frame took a slot (or was the check) before the real one came: the
+            # buffer stays open for it, and is given up when a newer one completes.
             if not part.failed:
                 self.faults.count("bad_buffer_crc", spec.name)
                 part.failed = True
-            if check.message is None or len(part.checks) >= CANDIDATES_PER_SEGMENT:
-                self._finish(spec, cylinder, part)
-            # else a check frame that is not this buffer's: the real one may follow
             return None
         payloads, counter, full_cycle = found
         self._finish(spec, cylinder, part)
@@ -362,9 +375,18 @@ class BufferAssembler:
         )
 
     def _finish(self, spec: BufferSpec, cylinder: int, part: _Partial) -> None:
+        """``part`` is done (delivered or dropped): the buffers of earlier cycles still
+        open will not complete now (a newer combustion's buffer is in)."""
         key = (spec.name, cylinder)
-        del self._partial[key]
-        self._done[key] = [part.cycle_raw, False]
+        parts = self._partial[key]
+        del parts[part.cycle_raw]
+        modulo = spec.codec.cycle_modulo
+        for raw in [r for r in parts if 0 < (part.cycle_raw - r) % modulo < modulo // 2]:
+            self._drop(parts, raw)
+        done = self._done.setdefault(key, {})
+        done[part.cycle_raw] = False
+        while len(done) > OPEN_BUFFERS:
+            del done[next(iter(done))]
 
     def _verified(self, spec: BufferSpec,
                   part: _Partial) -> tuple[list[bytes], int, int | None] | None:
@@ -393,10 +415,9 @@ class BufferAssembler:
 
     def flush(self) -> None:
         """Count every unfinished buffer as ``incomplete_buffer`` and forget it."""
-        for part in self._partial.values():
-            if not part.failed:
-                self.faults.count("incomplete_buffer", part.spec.name)
-        self._partial.clear()
+        for parts in self._partial.values():
+            for raw in list(parts):
+                self._drop(parts, raw)
 
     def _full_cycle(
         self, key: tuple[str, int], spec: BufferSpec, raw: int, hint: int | None

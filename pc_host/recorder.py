@@ -81,7 +81,7 @@ class RecorderNode(NodeBase):
         self.frames += 1
         if self.log is not None:
             self.log.on_message_received(msg)
-        if self.rx.contract.buffer_for_id(msg.arbitration_id) is not None:
+        if not msg.is_extended_id and self.rx.contract.buffer_for_id(msg.arbitration_id):
             return []  # buffers are logged, not tabulated: no need to decode them
         rx = self.rx.check(msg)
         if rx is None or not rx.ok:

@@ -378,7 +378,7 @@ def test_a_stray_segment_before_the_real_one_is_outvoted_by_the_buffer_crc(class
     forged = bytearray(frames[1].data)
     forged[-2] ^= 0x5A  # samples changed, header (segment, cylinder, cycle) kept
     stray = frames[1].__class__(arbitration_id=frames[1].arbitration_id, data=bytes(forged),
-                                is_fd=frames[1].is_fd)
+                                is_fd=frames[1].is_fd, is_extended_id=False)
     asm = BufferAssembler(classic=classic)
     done = [b for f in [stray, *frames] if (b := asm.feed(f)) is not None]
     assert len(done) == 1 and np.array_equal(done[0].counts, counts)
@@ -408,16 +408,16 @@ def test_assembler_flush_bad_length_and_undefined_segment():
     f = segment_buffer("ion", 1, 1, np.zeros(128, np.uint16))
     asm.feed(f[0])
     short = f[1].__class__(
-        arbitration_id=f[1].arbitration_id, data=bytes(f[1].data)[:8], is_fd=True
-    )
+        arbitration_id=f[1].arbitration_id, data=bytes(f[1].data)[:8], is_fd=True,
+        is_extended_id=False)
     assert asm.feed(short) is None
     # set the multiplexer to a segment the DBC does not define (position read from the DBC)
     mux = FULL.buffer("ion", classic=False).codec.mux
     word = int.from_bytes(bytes(f[2].data), "little")
     word = (word & ~(((1 << mux.length) - 1) << mux.start)) | (31 << mux.start)
     bad = f[2].__class__(
-        arbitration_id=f[2].arbitration_id, data=word.to_bytes(len(f[2].data), "little"), is_fd=True
-    )
+        arbitration_id=f[2].arbitration_id, data=word.to_bytes(len(f[2].data), "little"),
+        is_fd=True, is_extended_id=False)
     assert asm.feed(bad) is None
     asm.flush()
     assert (faults["bad_length"], faults["out_of_range"], faults["incomplete_buffer"]) == (1, 1, 1)

@@ -1,0 +1,194 @@
+"""A fault campaign on a live vcan0: random frames during a closed-loop run.
+
+While `ionspark run --interface socketcan` runs its five node processes, a thread of
+this test sends seeded random traffic (:mod:`dbc.fuzz`) on the same vcan0 at 250
+frames/s: random payloads on every DBC ID, wrong lengths, unknown standard and extended
+IDs, classic and CAN FD frames. The run must be the run it would have been:
+
+* it completes; cycles.csv has exactly cycles x cylinders rows, no phantom row (no
+  cylinder the run does not have, no cycle it did not run);
+* the test cell's steps land on time; lockstep has no deadline miss and no fallback;
+* the controlled PPP is within 0.5 deg of the same seed's clean run;
+* the fault counters account for the frames injected: the recorder (it hears
+  everything) counts each one on a scalar ID or an unknown ID, the host each one on a
+  buffer ID.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import ionspark_launch  # noqa: F401 - first: python-can without asammdf (see _import_can)
+from dbc import load_contract
+from dbc.fuzz import FrameFuzzer, FuzzLog, run_fuzzer
+
+pytestmark = pytest.mark.vcan
+
+RATE = 250.0  # frames/s of random traffic
+RUN_TIMEOUT_S = 300.0
+
+SCENARIO = """\
+description = "fuzz campaign: controller-on, switched on at cycle 20"
+cycles = {cycles}
+pace = "{pace}"
+seed = 5
+
+[testcell]
+rpm = {rpm}
+map_kpa = 55.0
+ppp_ref_deg = 16.0
+controller = false
+
+[plant]
+peer_timeout_s = 60.0
+spark_timeout_s = 30.0
+answer_timeout_s = 30.0
+
+[ecu]
+base_offset_deg = -12.0
+lockstep_timeout_s = 30.0
+
+[host]
+buffer_timeout_s = {buffer_timeout}
+
+[[timeline]]
+cycle = 20
+controller = true
+
+[[timeline]]
+cycle = {ref_step}
+ppp_ref_deg = 18.0
+"""
+
+
+def scenario(tmp_path: Path, pace: str, cycles: int, rpm: float = 1500.0) -> str:
+    path = tmp_path / f"fuzz-{pace}.toml"
+    path.write_text(SCENARIO.format(
+        cycles=cycles, pace=pace, rpm=rpm, ref_step=cycles // 2,
+        buffer_timeout=30.0 if pace == "lockstep" else 0.05))
+    return str(path)
+
+
+def run(out: Path, scenario_path: str, channel: str | None, classic: bool,
+        fuzz_seed: int | None) -> tuple[int, dict, FuzzLog | None]:
+    """One run (on vcan0 with nodes as processes, or on the in-process virtual bus when
+    ``channel`` is None), with random traffic from this process when ``fuzz_seed``."""
+    import can
+
+    import ionspark
+
+    argv = ["run", "--scenario", scenario_path, "--quiet", "--no-plots", "--out", str(out),
+            "--timeout", str(RUN_TIMEOUT_S)]
+    if channel is not None:
+        argv += ["--interface", "socketcan", "--channel", channel]
+    if classic:
+        argv.append("--classic")
+    log = stop = thread = bus = None
+    if fuzz_seed is not None:
+        bus = can.Bus(interface="socketcan", channel=channel, fd=not classic)
+        stop, log = threading.Event(), FuzzLog()
+        thread = threading.Thread(target=run_fuzzer, daemon=True, args=(
+            bus, FrameFuzzer(fuzz_seed, classic=classic), RATE, stop, log))
+        thread.start()
+    t0 = time.monotonic()
+    try:
+        rc = ionspark.main(argv)
+    finally:
+        if thread is not None:
+            stop.set()
+            thread.join(10.0)
+            bus.shutdown()
+    print(f"run {argv[2:]}: exit {rc} in {time.monotonic() - t0:.1f} s, "
+          f"fuzz {log.as_dict() if log else None}")
+    summary = json.loads((out / "summary.json").read_text())
+    return rc, summary, log
+
+
+def table(out: Path) -> dict[str, np.ndarray]:
+    data = np.genfromtxt(out / "cycles.csv", delimiter=",", names=True, dtype=None,
+                         encoding="utf-8")
+    return {name: data[name] for name in data.dtype.names}
+
+
+def late_ppp(c: dict, n: int = 60) -> float:
+    return float(np.nanmean(c["ppp_true_deg"][-n:].astype(float)))
+
+
+def assert_whole(rc: int, summary: dict, out: Path, cycles: int) -> dict:
+    why = json.dumps({k: summary.get(k) for k in ("complete", "errors", "cycles",
+                                                  "deadline_misses", "faults")})[:4000]
+    assert rc == 0 and summary["complete"] and summary["errors"] == {}, why
+    c = table(out)
+    # exactly cycles x cylinders rows: no phantom cylinder, no phantom cycle, no gap
+    assert c["cylinder"].tolist() == [1] * cycles, why
+    assert c["cycle"].tolist() == list(range(cycles)), why
+    assert summary["nodes"]["recorder"]["incomplete_rows"] == 0, why
+    cell = summary["test_cell"]
+    assert cell["late_steps"] == cell["step_timeouts"] == 0, why
+    return c
+
+
+def assert_accounted(summary: dict, log: FuzzLog, classic: bool) -> None:
+    """Every injected frame is a counted fault somewhere: the recorder counts those on
+    unknown IDs and on the scalar messages, the host those on its buffer messages."""
+    contract = load_contract(classic)
+    buffers = {b.name for b in load_contract(None).buffers}
+    ours = {m.name for m in contract.db.messages}
+    rec = summary["faults"]["recorder"]["by_message"]
+    host = summary["faults"]["host"]["by_message"]
+    unknown = sum(r.get("unknown_id", 0) for name, r in rec.items() if name.startswith("0x"))
+    assert unknown == log.by_kind["standard"] + log.by_kind["extended"], (unknown, log.as_dict())
+    for name in {n for n, _ in log.by_message}:
+        sent = log.by_message[(name, "payload")] + log.by_message[(name, "length")]
+        if name in buffers:
+            if name not in ours:  # the other variant's buffers are unknown IDs to the host
+                continue
+            counted = sum(host.get(name, {}).values())
+            # a stray segment for a cycle of its own is counted when it is given up on
+            assert counted >= 0.97 * sent, (name, counted, sent)
+        else:
+            counted = sum(rec.get(name, {}).values())
+            # a random payload whose CRC matched (1 in 256) may still be a plausible
+            # first frame of a stream the recorder had not seen (the cyclic test-cell
+            # messages before the run): at most a few
+            assert sent - 2 <= counted <= sent, (name, counted, sent, rec.get(name))
+
+
+@pytest.mark.parametrize("classic", [False, True], ids=["fd", "classic"])
+def test_random_frames_change_nothing_in_a_lockstep_run(vcan_channel, tmp_path, classic):
+    cycles = 160
+    path = scenario(tmp_path, "lockstep", cycles)
+    _, clean_summary, _ = run(tmp_path / "clean", path, None, classic, None)
+    clean = table(tmp_path / "clean")
+    rc, summary, log = run(tmp_path / "fuzzed", path, vcan_channel, classic, fuzz_seed=11)
+    c = assert_whole(rc, summary, tmp_path / "fuzzed", cycles)
+    assert log.sent >= 200, log.as_dict()  # the campaign ran through the loop
+    assert summary["deadline_misses"] == 0
+    assert summary["nodes"]["ecu"]["fallback_cycles"] == 0
+    assert abs(late_ppp(c) - late_ppp(clean)) <= 0.5
+    # lockstep is reproducible: the fuzzed run is the clean run, frame for frame
+    assert np.array_equal(c["spark_advance_deg"], clean["spark_advance_deg"])
+    assert_accounted(summary, log, classic)
+    assert clean_summary["complete"]
+
+
+def test_random_frames_in_a_real_time_run(vcan_channel, tmp_path):
+    """Real time, 1 cylinder at 1500 rpm (80 ms a cycle: the one-CPU guest keeps up):
+    the fuzzed run against a clean run on the same vcan0."""
+    cycles = 150
+    path = scenario(tmp_path, "realtime", cycles)
+    _, clean_summary, _ = run(tmp_path / "clean", path, vcan_channel, False, None)
+    clean = assert_whole(0, clean_summary, tmp_path / "clean", cycles)
+    rc, summary, log = run(tmp_path / "fuzzed", path, vcan_channel, False, fuzz_seed=12)
+    c = assert_whole(rc, summary, tmp_path / "fuzzed", cycles)
+    assert log.sent >= 0.8 * RATE * cycles * 0.08, log.as_dict()
+    # what real time may miss, it misses whether or not the bus is noisy
+    assert summary["deadline_misses"] <= clean_summary["deadline_misses"] + 3
+    assert abs(late_ppp(c) - late_ppp(clean)) <= 0.5
+    assert_accounted(summary, log, False)
