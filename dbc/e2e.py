@@ -30,8 +30,11 @@ alive counter, so a frame rejected for any reason leaves the counter state as
 it was. The counter of a stream that jumps (a sender that restarted, or a
 forged frame whose CRC matched) is not believed at once: the jump is rejected
 and remembered, and the stream is trusted again only when the next frame
-advances consistently from it (AUTOSAR's E2E state machine in miniature). A
-stream's very first frame is accepted when it is plausible.
+advances consistently from it (AUTOSAR's E2E state machine in miniature). The
+first frame of a cyclic message's stream (test-cell commands, heartbeats) is
+not acted upon either (reason ``unconfirmed``, counted apart, not a fault): it
+comes again within its period. A per-combustion frame's first is accepted when
+it is plausible.
 """
 
 from __future__ import annotations
@@ -120,6 +123,8 @@ class _Layout:
     defaults: dict[str, SignalValue]
     required: frozenset[str]
     limits: dict[str, tuple[float, float]]  # physical range of numeric signals
+    # the signals whose raw field can hold more than the DBC's [minimum|maximum]
+    checked_limits: tuple[tuple[str, tuple[float, float]], ...]
     choices: dict[str, dict[int, str]]  # raw value -> name, for enumerated signals
     names: dict[str, frozenset[str]]  # the choice names each enumerated signal accepts
     cycle: str | None
@@ -129,11 +134,17 @@ class _Layout:
     codec: ScalarCodec | None  # None: multiplexed (a buffer), cantools decodes it
 
 
-def _physical_range(sig) -> tuple[float, float]:
-    """The DBC's minimum/maximum, else what the raw field can hold."""
+def _raw_range(sig) -> tuple[float, float]:
+    """What the raw field can hold, in physical units."""
     bits = sig.length - 1 if sig.is_signed else sig.length
     raw_lo, raw_hi = (-(1 << bits), (1 << bits) - 1) if sig.is_signed else (0, (1 << bits) - 1)
     lo, hi = sorted((raw_lo * sig.scale + sig.offset, raw_hi * sig.scale + sig.offset))
+    return lo, hi
+
+
+def _physical_range(sig) -> tuple[float, float]:
+    """The DBC's minimum/maximum, else what the raw field can hold."""
+    lo, hi = _raw_range(sig)
     return (lo if sig.minimum is None else sig.minimum,
             hi if sig.maximum is None else sig.maximum)
 
@@ -152,6 +163,8 @@ def _layout(classic: bool | None, name: str) -> _Layout:
                   else s.initial for s in m.signals if s.raw_initial is not None},
         required=frozenset(s.name for s in m.signals),
         limits={s.name: _physical_range(s) for s in m.signals},
+        checked_limits=tuple((s.name, _physical_range(s)) for s in m.signals
+                             if not s.choices and _physical_range(s) != _raw_range(s)),
         choices=choices,
         names={k: frozenset(v.values()) for k, v in choices.items()},
         cycle=None if cyc is None else cyc.name,
@@ -258,7 +271,8 @@ class Checker:
     DBC's ``E2EMaxDeltaCounter`` (one int for all, or per message name).
     ``window``: the node's :class:`~dbc.plausibility.CycleWindow` (its cylinders
     and the engine's present cycle, which accepted ``EngineState`` frames move
-    on); None checks no plausibility.
+    on); None checks no plausibility. ``confirm_new_streams=False`` acts on a
+    cyclic stream's first frame too (a decoder that is not a node: a test).
 
     Counter state is kept per (message, cylinder). A repeated counter is
     rejected without changing the state; a jump beyond ``max_delta`` is
@@ -275,6 +289,7 @@ class Checker:
         faults: FaultCounters | None = None,
         max_delta: int | Mapping[str, int] | None = None,
         window: CycleWindow | None = None,
+        confirm_new_streams: bool = True,
     ) -> None:
         self.contract = load_contract(classic)
         self.faults = faults if faults is not None else FaultCounters()
@@ -289,6 +304,13 @@ class Checker:
             raise ValueError(f"node {node!r} receives no message in the DBC")
         self._max_delta = max_delta
         self.window = window
+        # Cyclic messages (test-cell commands, heartbeats, temperatures) come again
+        # within their period: a new stream of them is believed from its second
+        # consistent frame. Per-combustion frames are acted on at once, when plausible.
+        self._confirm_first = {m.name for m in self.contract.db.messages
+                               if str(self.contract.attribute(m, "SendTrigger")) == "Cyclic"
+                               and confirm_new_streams}
+        self.unconfirmed = 0  # first frames of new cyclic streams, not acted upon
         # (message, cylinder) -> [last accepted counter, counter of a jump not yet believed]
         self._last: dict[tuple[str, object], list] = {}
 
@@ -334,8 +356,13 @@ class Checker:
         except Exception:  # noqa: BLE001 - cantools raises several types
             return self._reject("decode_error", m.name)
         for sig, table in lay.choices.items():  # choice names as plain str
-            raw = signals[sig]
-            signals[sig] = table.get(raw, raw)
+            name = table.get(signals[sig])
+            if name is None:  # a value the DBC's table does not have
+                return self._reject("implausible", m.name)
+            signals[sig] = name
+        for sig, (lo, hi) in lay.checked_limits:  # what no sender may send
+            if not lo <= signals[sig] <= hi:
+                return self._reject("implausible", m.name)
         cylinder = signals.get(CYLINDER)
         window = self.window
         if window is not None and cylinder is not None and (
@@ -348,6 +375,9 @@ class Checker:
             return self._reject("unexpected_cycle", m.name)
         if spec is not None:
             reason = self._counter(m.name, cylinder, int(signals[COUNTER]), spec)
+            if reason == UNCONFIRMED:
+                self.unconfirmed += 1
+                return Rx(m.name, None, reason)
             if reason is not None:
                 return self._reject(reason, m.name)
         if window is not None and m.name == ENGINE_STATE:
@@ -356,7 +386,8 @@ class Checker:
 
     def _counter(self, name: str, cylinder: object, counter: int, spec: E2ESpec) -> str | None:
         return alive_counter_step(self._last, (name, cylinder), counter, spec.counter_modulo,
-                                  self._max_delta_for(name, spec))
+                                  self._max_delta_for(name, spec),
+                                  confirm_first=name in self._confirm_first)
 
     def _max_delta_for(self, name: str, spec: E2ESpec) -> int:
         if isinstance(self._max_delta, int):
@@ -371,29 +402,44 @@ class Checker:
 
 
 def alive_counter_step(streams: dict, key: object, counter: int, modulo: int,
-                       max_delta: int) -> str | None:
+                       max_delta: int, confirm_first: bool = False) -> str | None:
     """One frame of the alive-counter stream ``key``: None to accept it (the state
-    in ``streams`` moves on), else the fault reason (``repeated_counter``,
-    ``stale_counter``). ``streams[key]`` is ``[last accepted, jump not yet believed]``.
+    in ``streams`` moves on), else why not (``repeated_counter``, ``stale_counter``,
+    or ``unconfirmed``: the first frame of a stream that must first advance).
+    ``streams[key]`` is ``[last accepted or None, jump not yet believed or None]``.
 
     A jump is believed only when the stream goes on from it: the frame after a
     restart follows the jumped-to counter; a stray or forged frame is followed
-    by the real stream, which follows the old one.
+    by the real stream, which follows the old one. ``confirm_first``: a new
+    stream, too, is believed from its second consistent frame on.
     """
     state = streams.get(key)
     if state is None:
+        if confirm_first:
+            streams[key] = [None, counter]
+            return UNCONFIRMED
         streams[key] = [counter, None]
         return None
     last, jumped = state
+    follows_jump = jumped is not None and 0 < (counter - jumped) % modulo <= max_delta
+    if last is None:  # a stream not confirmed yet
+        if follows_jump:
+            state[0], state[1] = counter, None
+            return None
+        state[1] = counter
+        return UNCONFIRMED
     delta = (counter - last) % modulo
-    if 0 < delta <= max_delta or (jumped is not None
-                                  and 0 < (counter - jumped) % modulo <= max_delta):
+    if 0 < delta <= max_delta or follows_jump:
         state[0], state[1] = counter, None
         return None
     if delta == 0:
         return "repeated_counter"
     state[1] = counter
     return "stale_counter"
+
+
+#: Why a stream's first frame is not acted upon yet (not a fault: it is counted apart).
+UNCONFIRMED = "unconfirmed"
 
 
 def _cycle_ok(

@@ -15,10 +15,15 @@ is what a node knows about the engine to reject those:
   ``EngineState`` may only move the engine forward, by at most
   ``engine_ahead`` cycles (a few lost frames), never back.
 
-Until the first ``EngineState`` there is no present cycle and every cycle is
-plausible: a node that starts before the plant has nothing to compare with.
-Cycle fields are read modulo their width (16 bits, or the low byte in classic
-buffers and the truth frames) and extended to the cycle nearest the present one.
+Until the first ``EngineState`` the present cycle is taken as 0, where every
+run starts. A node that joins a running engine (a restarted host or recorder)
+finds its ``EngineState`` frames implausible at first; two that follow each
+other (the second one to ``engine_ahead`` cycles after the first) are the
+engine, and the window moves to them. That also heals a node that believed a
+stray frame: one forged ``EngineState`` cannot hold the window, a consistent
+stream of them would need two CRC matches in a row. Cycle fields are read
+modulo their width (16 bits, or the low byte in classic buffers and the truth
+frames) and extended to the cycle nearest the present one.
 """
 
 from __future__ import annotations
@@ -48,6 +53,9 @@ class CycleWindow:
         self.behind, self.ahead, self.engine_ahead = behind, ahead, engine_ahead
         self._present: dict[int, int] = {}
         self._newest: int | None = None
+        # cylinder -> cycle of its latest implausible EngineState (a stream to move to)
+        self._candidate: dict[int, int] = {}
+        self._moving: tuple[int, int] | None = None  # (cylinder, cycle) cycle_ok moved to
 
     def cylinder_ok(self, cylinder: object) -> bool:
         return self.cylinders is None or cylinder in self.cylinders
@@ -57,29 +65,44 @@ class CycleWindow:
         else the newest of any cylinder, else None (no ``EngineState`` yet)."""
         return self._present.get(cylinder, self._newest)
 
-    def extend(self, cylinder: int, raw: int, bits: int) -> int | None:
-        """``raw`` (a cycle modulo ``2**bits``) as the cycle nearest the present one."""
+    def _reference(self, cylinder: int) -> int:
         ref = self.present(cylinder)
-        return None if ref is None else extend_cycle(raw, ref, bits)
+        return 0 if ref is None else ref  # before the first EngineState: a run starts at 0
+
+    def extend(self, cylinder: int, raw: int, bits: int) -> int:
+        """``raw`` (a cycle modulo ``2**bits``) as the cycle nearest the present one."""
+        return extend_cycle(raw, self._reference(cylinder), bits)
 
     def cycle_ok(self, cylinder: int, raw: int, bits: int, engine: bool = False) -> bool:
         """Whether a frame of ``cylinder`` carrying cycle ``raw`` is inside the window
-        (``engine``: the frame is an ``EngineState``, which may only move forward)."""
-        ref = self.present(cylinder)
-        if ref is None:
-            return True
+        (``engine``: the frame is an ``EngineState``, which may only move forward, or
+        to a stream of its own that follows on; :meth:`note_engine` then moves there)."""
+        ref = self._reference(cylinder)
         cycle = extend_cycle(raw, ref, bits)
-        if engine and cylinder in self._present:
-            return ref <= cycle <= ref + self.engine_ahead
-        if engine:  # a cylinder's first EngineState: near the other cylinders' cycles
-            return ref - self.behind <= cycle <= ref + self.engine_ahead
-        return ref - self.behind <= cycle <= ref + self.ahead
+        if not engine:
+            return ref - self.behind <= cycle <= ref + self.ahead
+        seen = cylinder in self._present
+        if (ref <= cycle if seen else ref - self.behind <= cycle) and (
+                cycle <= ref + self.engine_ahead):
+            return True
+        # Not where this node thought the engine was: the engine, if it goes on from here.
+        last = self._candidate.get(cylinder)
+        self._candidate[cylinder] = extend_cycle(raw, last if last is not None else ref, bits)
+        if last is not None and last < self._candidate[cylinder] <= last + self.engine_ahead:
+            self._moving = (cylinder, self._candidate[cylinder])
+            return True
+        return False
 
     def note_engine(self, cylinder: int, raw: int, bits: int) -> int:
         """Record an accepted ``EngineState`` (or, in the plant, a triggered cycle);
         returns the full cycle number."""
-        ref = self.present(cylinder)
-        cycle = raw if ref is None else extend_cycle(raw, ref, bits)
+        moving, self._moving = self._moving, None
+        self._candidate.pop(cylinder, None)
+        if moving is not None and moving[0] == cylinder and moving[1] % (1 << bits) == raw:
+            self._present[cylinder] = moving[1]  # the engine is elsewhere: go there
+            self._newest = max(self._present.values())
+            return moving[1]
+        cycle = extend_cycle(raw, self._reference(cylinder), bits)
         self.note_cycle(cylinder, cycle)
         return cycle
 

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dbc import BufferAssembler, extend_cycle
+from dbc import BufferAssembler, extend_cycle, load_contract
 from dbc.runtime import NodeBase, acceptance_filters
 from pc_host.controller import CONTROLLERS, ControlInput, get_controller
 from pc_host.estimators import get_estimator
@@ -52,8 +52,9 @@ class HostConfig:
         get_controller(self.controller, self.gain)
         if self.feedback not in ("ion", "pressure"):
             raise ValueError(f"host: feedback must be 'ion' or 'pressure', not {self.feedback!r}")
-        if not -10.0 <= self.ppp_ref_deg <= 60.0:
-            raise ValueError("host: ppp_ref_deg must be within -10..60 deg ATDC")
+        lo, hi = load_contract(None).signal_range("TestCellCommand", "PppReference")
+        if not lo <= self.ppp_ref_deg <= hi:  # what the test cell may command, too
+            raise ValueError(f"host: ppp_ref_deg must be within {lo:g}..{hi:g} deg ATDC")
         if self.trim_calibration:
             if not getattr(CONTROLLERS.get(self.controller), "uses_thermal_features", False):
                 raise ValueError(f"host: trim_calibration is for the adaptive controller, "

@@ -30,7 +30,7 @@ import numpy as np
 
 from dbc import extend_next_cycle, segment_buffer
 from dbc.runtime import NodeBase, Timers
-from plant.engine import EngineConfig, run_cycle
+from plant.engine import EngineConfig, check_inputs, run_cycle
 from plant.measurement import measure_cycle
 from plant.params import SAAB_23
 
@@ -469,6 +469,11 @@ class PlantNode(NodeBase):
         else:
             changes["rpm"] = float(s["SpeedDemand"])
             changes["map_kpa"] = float(s["ManifoldPressureDemand"])
+            try:  # a demand the engine model does not cover is not one a test cell sends
+                check_inputs(changes["rpm"], changes["map_kpa"], None)
+            except ValueError:
+                self.faults.count("implausible", name)
+                return []
         self.pending.append((self.from_cycle(name, int(s["FromCycle"]), self._cycle_now()),
                              changes))
         return []

@@ -58,12 +58,15 @@ def frames(draw, ids=None):
 def primed_checker(node: str) -> Checker:
     """A node's checker that has seen the engine at cycle 100 and each of its streams."""
     window = CycleWindow(cylinders=(1, 3))
+    for cyl in (1, 3):
+        window.note_cycle(cyl, 98)  # the engine is running
     rx = Checker(node, classic=None, window=window)
     enc = Encoder()
     for cycle in (99, 100):
         for cyl in (1, 3):
             rx.check(enc.encode("EngineState", {"Cylinder": cyl, "Cycle": cycle,
                                                 "EngineSpeed": 1500, "ManifoldPressure": 55.0}))
+            window.note_cycle(cyl, cycle)  # the plant does not read EngineState: it makes it
             rx.check(enc.encode("HostCorrection", {"Cylinder": cyl, "Cycle": cycle,
                                                    "Correction": 0.0, "PppEstimate": 16.0,
                                                    "EstimateStatus": "ok"}))

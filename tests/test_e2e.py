@@ -128,7 +128,7 @@ def test_data_ids_come_from_the_dbc():
 # --------------------------------------------------------------------------- round trips
 @pytest.mark.parametrize("name", list(SAMPLE))
 def test_encode_check_round_trip(name):
-    enc, rx = Encoder(), Checker(RECEIVER[name])
+    enc, rx = Encoder(), Checker(RECEIVER[name], confirm_new_streams=False)
     for k in range(20):  # counter wraps past 15
         values = dict(SAMPLE[name])
         if "Cycle" in values:
@@ -149,7 +149,7 @@ def test_encode_check_round_trip(name):
 
 
 def test_resolution_of_correction_and_spark():
-    enc, rx = Encoder(), Checker("Plant")
+    enc, rx = Encoder(), Checker("Plant", confirm_new_streams=False)
     r = rx.check(
         enc.encode(
             "EcuSpark", {"Cylinder": 1, "Cycle": 0, "SparkAdvance": 12.34, "Correction": 0.0333}
@@ -170,7 +170,7 @@ def test_encoder_defaults_required_and_unknown_signals():
         )
     with pytest.raises(Exception):  # noqa: B017 - outside the DBC's range
         enc.encode("EcuSpark", {"Cylinder": 1, "Cycle": 1, "SparkAdvance": 75, "Correction": 0})
-    hb = Checker("Recorder").check(
+    hb = Checker("Recorder", confirm_new_streams=False).check(
         enc.encode("HeartbeatEcu", {"NodeState": "running", "Uptime": 1.5})
     )
     assert hb.ok and hb.signals["NodeState"] == "running" and hb.signals["FaultCount"] == 0
@@ -274,7 +274,7 @@ def test_max_delta_is_configurable():
 
 
 def test_cycle_expectation_wraps_and_ignores_messages_without_cycle():
-    enc, rx = Encoder(), Checker("Host")
+    enc, rx = Encoder(), Checker("Host", confirm_new_streams=False)
     assert rx.check(
         enc.encode(
             "EcuSpark", {"Cylinder": 1, "Cycle": 65_536 + 7, "SparkAdvance": 5, "Correction": 0}
@@ -382,7 +382,7 @@ def test_encoder_packs_exactly_what_cantools_strict_packs_and_refuses_the_same()
 def test_command_cycles_wrap_like_the_cycle_counter_past_65535():
     """A test cell running past 65,535 cycles sends its FromCycle (and NextStepCycle,
     past 2**32) modulo the field (cantools would refuse them); receivers extend them."""
-    enc, rx = Encoder(), Checker("Plant")
+    enc, rx = Encoder(), Checker("Plant", confirm_new_streams=False)
     sent = enc.encode("TestCellCommand", {**SAMPLE["TestCellCommand"], "FromCycle": 70_000})
     assert rx.check(sent).signals["FromCycle"] == 70_000 - 65_536
     sched = enc.encode("TestCellSchedule", {"NextStepCycle": 2**32 + 5, "StepPending": 1,
@@ -444,6 +444,7 @@ def test_frames_about_another_engine_are_implausible_and_change_nothing():
         return sender.encode("EngineState", {"Cylinder": cyl, "Cycle": cycle, "EngineSpeed": 1500,
                                           "ManifoldPressure": 55.0, "WaterInjection": 0.0})
 
+    window.note_cycle(1, 99)  # the engine has been running for a while
     assert rx.check(state(1, 100)).ok and window.present(1) == 100
     stray = Encoder()  # another sender: its counters are its own
     assert rx.check(state(5, 100, stray)).reason == "implausible"  # a cylinder not in the run
@@ -458,3 +459,38 @@ def test_frames_about_another_engine_are_implausible_and_change_nothing():
     assert rx.faults["implausible"] == 4 and rx.faults.total == 4
     assert rx.faults.by_message() == {"EngineState": {"implausible": 3},
                                       "EcuSpark": {"implausible": 1}}
+
+
+def test_a_node_that_joins_a_running_engine_follows_it_from_its_second_engine_state():
+    """Before its first EngineState a node takes the engine to be starting (cycle 0); a
+    node started late (a restarted host) finds the engine at 5,000: the first frame is
+    implausible, the next one that follows on moves the window there. One stray frame
+    cannot move it; the real stream moves it back."""
+    from dbc.plausibility import CycleWindow
+
+    window = CycleWindow(cylinders=(1,))
+    enc, rx = Encoder(), Checker("Host", window=window)
+
+    def state(cycle, sender=enc):
+        return sender.encode("EngineState", {"Cylinder": 1, "Cycle": cycle, "EngineSpeed": 1500,
+                                             "ManifoldPressure": 55.0})
+
+    assert rx.check(state(5000)).reason == "implausible" and window.present(1) is None
+    assert rx.check(state(5001)).ok and window.present(1) == 5001
+    stray = Encoder()
+    stray.encode("EngineState", {"Cylinder": 1, "Cycle": 0, "EngineSpeed": 1500,
+                                 "ManifoldPressure": 55.0, "AliveCounter": 9})
+    assert rx.check(state(30_000, stray)).reason == "implausible"
+    assert rx.check(state(5002)).ok and window.present(1) == 5002
+
+
+def test_a_new_stream_of_a_cyclic_message_is_believed_from_its_second_frame():
+    """Test-cell commands and heartbeats come every 100 ms: the first frame of a stream
+    (a node starting, or a stray frame before it) is not acted upon and not a fault."""
+    enc, rx = Encoder(), Checker("Plant")
+    command = {"ClosedLoopEnable": 1, "PppReference": 16.0}
+    first = rx.check(enc.encode("TestCellCommand", command))
+    assert first.reason == "unconfirmed" and rx.unconfirmed == 1 and rx.faults.total == 0
+    assert rx.check(enc.encode("TestCellCommand", command)).ok
+    hb = rx.check(enc.encode("HeartbeatEcu", {"NodeState": "stopping", "Uptime": 1.0}))
+    assert hb.reason == "unconfirmed"  # a lone (stray) "stopping" stops nothing

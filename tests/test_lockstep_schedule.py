@@ -23,7 +23,7 @@ E2E_FIELDS = ("Crc", "AliveCounter")
 def decoded(frames, name):
     """The signals of the ``name`` frames among ``frames`` (their E2E fields aside),
     read by a checker of their own: each batch is checked, not the tests' order."""
-    read = Checker("Recorder", classic=None)
+    read = Checker("Recorder", classic=None, confirm_new_streams=False)
     rx = [read.check(m) for m in frames]
     return [{k: v for k, v in r.signals.items() if k not in E2E_FIELDS}
             for r in rx if r is not None and r.ok and r.name == name]
@@ -52,7 +52,7 @@ class Loop:
         self.to_cell = []  # plant frames the test cell has not seen yet
         self.states = []  # EngineState signals, in order
         self.now = 0.0
-        self.feed(self.cell.start(self.now))  # initial command and schedule
+        self.feed(introduced(self.cell, self.now))  # initial command and schedule
         self.take(self.plant.start(self.now))
 
     def feed(self, frames):
@@ -74,6 +74,13 @@ class Loop:
         frames, self.to_cell = self.to_cell, []
         for m in frames:
             self.feed(self.cell.on_frame(m, self.now))
+
+
+def introduced(cell, now=0.0):
+    """A test cell's first frames and its first repeat: a node believes a new stream of
+    the test cell's cyclic frames from its second frame on (as the plant, which waits
+    for the test cell's heartbeat, does at the start of a run)."""
+    return [*cell.start(now), *cell.on_timer(now + cell.period_s + 1e-6)]
 
 
 def cycles_seen(loop):
@@ -146,7 +153,7 @@ def test_the_schedule_says_what_comes_next_and_when_nothing_does():
 def test_no_hold_before_a_step_that_the_run_never_reaches(steps):
     plant = PlantNode(PlantNodeConfig(cycles=3))
     cell = TestCellNode(CellState(), steps)
-    for m in cell.start(0.0):
+    for m in introduced(cell):
         plant.on_frame(m, 0.0)
     assert decoded(plant.start(0.0), "EngineState")
     assert plant.held is None
@@ -170,6 +177,7 @@ def test_a_switch_lands_on_its_cycle_after_the_cycle_fields_wrapped():
     ecu = EcuNode(EcuConfig(), pace="realtime")  # fires without the host's answers
     ecu.start(0.0)
     ecu.logic.state(1).last_cycle = 69_999  # as after a long run
+    ecu.window.note_cycle(1, 69_999)
 
     def fire(cycle):
         state = ENC.encode("EngineState", {"Cylinder": 1, "Cycle": cycle, "EngineSpeed": 1500.0,
@@ -179,6 +187,7 @@ def test_a_switch_lands_on_its_cycle_after_the_cycle_fields_wrapped():
     command = {"ClosedLoopEnable": 0, "FeedbackSource": "ion", "FromCycle": 4,
                "PppReference": 16.0, "WaterInjection": 0.0}
     assert fire(70_000) == 0
+    ecu.on_frame(ENC.encode("TestCellCommand", command), 0.0)  # the test cell, as it was
     ecu.on_frame(ENC.encode("TestCellCommand", command), 0.0)  # old state, repeated
     ecu.on_frame(ENC.encode("TestCellCommand", {**command, "ClosedLoopEnable": 1,
                                                 "FromCycle": 70_002}), 0.0)
@@ -204,11 +213,11 @@ def test_a_test_cell_that_joins_late_is_not_waited_for():
     for _ in range(3):  # cycles 0..2 without a test cell
         frames = answer_all(frames)
     cell = TestCellNode(CellState(), [Step(cycle=1, water=1.0), Step(cycle=4, water=0.0)])
-    for m in cell.start(0.1):  # announces cycle 1: already behind the engine
+    for m in introduced(cell, 0.1):  # announces cycle 1: already behind the engine
         frames += plant.on_frame(m, 0.1)
     assert plant.late_steps == 1
-    for m in cell.on_timer(0.2):  # a repeat: counted once
-        frames += plant.on_frame(m, 0.2)
+    for m in cell.on_timer(0.3):  # a repeat: counted once
+        frames += plant.on_frame(m, 0.3)
     assert plant.late_steps == 1
     while frames:
         frames = answer_all(frames)
@@ -220,12 +229,12 @@ def test_a_restarted_test_cell_is_waited_for_again_once_it_has_seen_the_engine()
     loop = Loop(cycles=8, step_cycle=100, prompt=True)
     plant = loop.plant
     assert plant.cell_follows
-    loop.feed(loop.cell.on_timer(0.1))  # its repeat: "I have seen the engine"
+    loop.feed(loop.cell.on_timer(0.21))  # its repeat: "I have seen the engine"
     # ... it restarts: its schedules say it has not seen the engine since. Its alive
     # counters start again, so the plant believes it from its second frame on (E2E resync)
     fresh = TestCellNode(CellState(), [Step(cycle=100, water=1.0)])
-    for m in fresh.start(0.2):
-        plant.on_frame(m, 0.2)
+    for m in fresh.start(0.25):
+        plant.on_frame(m, 0.25)
     assert plant.cell_follows and plant.faults["stale_counter"] >= 1
     for m in fresh.on_timer(0.35):  # its first repeat
         plant.on_frame(m, 0.35)
@@ -261,7 +270,7 @@ def test_the_recorder_logs_changes_not_repeats():
     rec = RecorderNode(None)
     command = {"ClosedLoopEnable": 1, "FeedbackSource": "ion", "PppReference": 16.0,
                "WaterInjection": 0.0}
-    for from_cycle, ref in ((0, 16.0), (50, 16.0), (100, 19.0), (120, 19.0), (200, 16.0),
+    for from_cycle, ref in ((0, 16.0), (0, 16.0), (50, 16.0), (100, 19.0), (120, 19.0), (200, 16.0),
                             (230, 16.0)):
         rec.on_frame(ENC.encode("TestCellCommand", {**command, "FromCycle": from_cycle,
                                                     "PppReference": ref}), 0.0)

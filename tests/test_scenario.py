@@ -26,7 +26,7 @@ def run_bad(tmp_path, text):
     ("cycles = 10\n[[timeline]]\ncycle = 40\nwater = 1.0\n", "outside 0..9"),
     # what the test cell would only have failed to send mid-run, now refused at load
     ("cycles = 10\n[testcell]\nppp_ref_deg = 500.0\n",
-     "[testcell]: ppp_ref_deg = 500.0 is outside -100..100"),
+     "[testcell]: ppp_ref_deg = 500.0 is outside -10..60"),
     ("cycles = 10\n[testcell]\nfeedback = 'bogus'\n", "feedback 'bogus' is not one of ion"),
     ("cycles = 10\n[[timeline]]\ncycle = 3\nwater = 3.0\n",
      "timeline[0] (cycle 3): water = 3.0 is outside 0..1"),
