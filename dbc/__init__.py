@@ -15,13 +15,18 @@ package only reads it. One module per job:
 ``fastpath``       numpy pack/unpack of the 12-bit sample frames (bit-exact with
                    cantools, used by ``buffers``)
 ``faults``         :class:`FaultCounters` (dict-like, every reason counted)
+``plausibility``   :class:`~dbc.plausibility.CycleWindow` (the run's cylinders and the
+                   engine's present cycle: what a frame must be about to be believed)
 ``busload``        :func:`bus_load`, :func:`busload_report`
+``fuzz``           :class:`~dbc.fuzz.FrameFuzzer`, :func:`~dbc.fuzz.run_fuzzer` (seeded
+                   random traffic for a live bus: a fault campaign)
 =================  =============================================================
 
 Typical node edge::
 
-    faults = FaultCounters()
-    rx, asm, enc = Checker("Host", faults=faults), BufferAssembler(faults), Encoder()
+    faults, window = FaultCounters(), CycleWindow(cylinders=(1, 3, 4, 2))
+    rx = Checker("Host", faults=faults, window=window)
+    asm, enc = BufferAssembler(faults, window=window), Encoder()
     for msg in bus:
         if asm.accepts(msg):
             if (buf := asm.feed(msg)) is not None:

@@ -36,8 +36,9 @@ from .buffers import extend_cycle
 #: answer or a truth frame comes within a cycle or two; a late one on a loaded
 #: machine somewhat later.
 BEHIND = 8
-#: Cycles a frame may lead it (the other cylinders' counters run a cycle apart).
-AHEAD = 1
+#: Cycles a frame may lead it: the other cylinders run a cycle apart, and a node that
+#: lost a few EngineState frames (a full receive queue) lags the engine.
+AHEAD = 4
 #: How far one ``EngineState`` may move the engine on (frames lost below the node).
 ENGINE_AHEAD = 16
 

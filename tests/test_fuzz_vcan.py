@@ -120,17 +120,28 @@ def late_ppp(c: dict, n: int = 60) -> float:
     return float(np.nanmean(c["ppp_true_deg"][-n:].astype(float)))
 
 
+def why(summary: dict) -> str:
+    """What tells a lossy run from a disturbed one, compactly (for assertion messages)."""
+    keep = ("deadline_misses", "fallback_cycles", "late_corrections", "status", "estimates",
+            "kernel_drops", "rows", "incomplete_rows", "spark_missing", "answer_timeouts",
+            "host_latency_ms_p99", "realtime_overruns")
+    nodes = {role: {k: n[k] for k in keep if k in n}
+             | {"faults": {r: c for r, c in n["faults"]["counts"].items() if c}}
+             for role, n in summary.get("nodes", {}).items()}
+    return json.dumps({k: summary.get(k) for k in ("complete", "errors", "cycles",
+                                                   "test_cell")} | {"nodes": nodes})
+
+
 def assert_whole(rc: int, summary: dict, out: Path, cycles: int) -> dict:
-    why = json.dumps({k: summary.get(k) for k in ("complete", "errors", "cycles",
-                                                  "deadline_misses", "faults")})[:4000]
-    assert rc == 0 and summary["complete"] and summary["errors"] == {}, why
+    why_ = why(summary)
+    assert rc == 0 and summary["complete"] and summary["errors"] == {}, why_
     c = table(out)
     # exactly cycles x cylinders rows: no phantom cylinder, no phantom cycle, no gap
-    assert c["cylinder"].tolist() == [1] * cycles, why
-    assert c["cycle"].tolist() == list(range(cycles)), why
-    assert summary["nodes"]["recorder"]["incomplete_rows"] == 0, why
+    assert c["cylinder"].tolist() == [1] * cycles, why_
+    assert c["cycle"].tolist() == list(range(cycles)), why_
+    assert summary["nodes"]["recorder"]["incomplete_rows"] == 0, why_
     cell = summary["test_cell"]
-    assert cell["late_steps"] == cell["step_timeouts"] == 0, why
+    assert cell["late_steps"] == cell["step_timeouts"] == 0, why_
     return c
 
 
@@ -189,6 +200,6 @@ def test_random_frames_in_a_real_time_run(vcan_channel, tmp_path):
     c = assert_whole(rc, summary, tmp_path / "fuzzed", cycles)
     assert log.sent >= 0.8 * RATE * cycles * 0.08, log.as_dict()
     # what real time may miss, it misses whether or not the bus is noisy
-    assert summary["deadline_misses"] <= clean_summary["deadline_misses"] + 3
+    assert summary["deadline_misses"] <= clean_summary["deadline_misses"] + 3, why(summary)
     assert abs(late_ppp(c) - late_ppp(clean)) <= 0.5
     assert_accounted(summary, log, False)
