@@ -239,9 +239,52 @@ class _CanLogCapture(logging.Handler):
             logging.getLogger(r.name).handle(r)
 
 
+def receive_buffer_size() -> int:
+    """The SocketCAN receive buffer every node asks for: the DBC's busiest schedule
+    (8 cylinders, classic CAN) at the plant model's top speed, for
+    :data:`dbc.socketcan_rx.STALL_S` without reading
+    (:func:`dbc.socketcan_rx.receive_buffer_bytes`: 12,575,232 bytes)."""
+    from dbc.socketcan_rx import receive_buffer_bytes
+    from plant.params import LIMITS
+
+    return receive_buffer_bytes(LIMITS.rpm_max)
+
+
+def _make_bus(cfg: dict) -> can.BusABC:
+    """``can.Bus(**cfg)``; on SocketCAN the same arguments (python-can's
+    configuration merged in as ``can.Bus`` does) open a
+    :class:`dbc.socketcan_rx.SocketcanRxBus`, with its receive buffer sized
+    (:func:`receive_buffer_size`) and the kernel's drops counted."""
+    if cfg["interface"] != "socketcan":
+        return can.Bus(**cfg)
+    from dbc.socketcan_rx import SocketcanRxBus
+
+    kwargs = can.util.load_config(config=cfg)
+    del kwargs["interface"]
+    channel = kwargs.pop("channel", "")
+    kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
+    return SocketcanRxBus(channel, **kwargs)
+
+
+def rcvbuf_warning(bus: can.BusABC) -> str | None:
+    """One line when the kernel granted ``bus`` a smaller receive buffer than it
+    asked for (not root, ``net.core.rmem_max`` too small), saying how to raise it."""
+    wanted, got = getattr(bus, "rcvbuf_wanted", None), getattr(bus, "rcvbuf_bytes", None)
+    if wanted is None or got is None or got >= wanted:
+        return None
+    from dbc.socketcan_rx import SKB_TRUESIZE, STALL_S
+
+    frames = -(-got // SKB_TRUESIZE)  # it takes a frame while it holds less than got
+    return (f"ionspark: {bus.channel}: receive buffer {got} bytes ({frames} frames),"
+            f" {wanted} wanted ({STALL_S:g} s of the busiest traffic): the kernel may drop"
+            f" frames while a node is busy (counted in kernel_drops); run as root or raise"
+            f" the limit: sudo sysctl -w net.core.rmem_max={bus.rmem_max_needed}")
+
+
 def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
     """A python-can bus from the command line (or python-can's own config); any
-    failure is one line (a :class:`UsageError`, exit 2) saying what to do."""
+    failure is one line (a :class:`UsageError`, exit 2) saying what to do. On
+    SocketCAN, a receive buffer smaller than needed is one line on stderr."""
     cfg = dict(cfg or bus_config(args))
     where = f"cannot open CAN interface {cfg['interface']!r}" + (
         f" channel {cfg['channel']!r}" if "channel" in cfg else "")
@@ -251,7 +294,7 @@ def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
             raise UsageError(f"{where}: {problem}")
     with _CanLogCapture() as said:
         try:
-            bus = can.Bus(**cfg)
+            bus = _make_bus(cfg)
         except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
             hint = ""
             if cfg["interface"] == "socketcan" and getattr(exc, "errno", None) == 97:
@@ -265,6 +308,9 @@ def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
     if error is not None:
         raise UsageError(error)
     said.replay()
+    warning = rcvbuf_warning(bus)
+    if warning:
+        print(warning, file=sys.stderr)
     return bus
 
 
