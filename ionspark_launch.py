@@ -434,7 +434,10 @@ class Gateway:
             t.join(5.0)
         self.virtual.shutdown()
         return {"to_bus": self.to_bus, "from_bus": self.from_bus,
-                "echoes_dropped": self.echoes, "send_errors": self.send_errors}
+                "echoes_dropped": self.echoes, "send_errors": self.send_errors,
+                # what the interface lost before the gateway read it (None: not told)
+                "kernel_drops": getattr(self.real, "kernel_drops", None),
+                "rcvbuf_bytes": getattr(self.real, "rcvbuf_bytes", None)}
 
 
 @contextlib.contextmanager
@@ -514,7 +517,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
         errors["gateway"] = repr(gateway.error)
     nodes["recorder"].write()
     summary = summarise(sc, {r: runners[r].summary() for r in ROLES}, wall, errors,
-                        complete=plant.finished and not errors)
+                        complete=plant.finished and not errors, gateway=counts)
     if counts is not None:
         summary["gateway"] = counts
     summary["threads_cpu"] = cpu  # the CPU the node threads were pinned to, or None
@@ -800,16 +803,85 @@ def _progress_from_file(out_dir: Path) -> int:
 
 
 # ------------------------------------------------------------------ results
-def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool) -> dict:
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _drop_reason(who: str, drops: int, rcvbuf: int | None) -> str:
+    from dbc.socketcan_rx import SKB_TRUESIZE
+
+    text = f"{who} lost {_plural(drops, 'frame')} in the kernel's receive queue"
+    if rcvbuf is None:
+        return text
+    wanted = receive_buffer_size()
+    if rcvbuf < wanted:
+        return (f"{text} (receive buffer {rcvbuf} bytes of the {wanted} wanted: run as root "
+                f"or sudo sysctl -w net.core.rmem_max={-(-wanted // 2)})")
+    frames = -(-rcvbuf // SKB_TRUESIZE)
+    return (f"{text} (receive buffer {rcvbuf} bytes, {frames} frames: the node did not read"
+            f" for longer than that)")
+
+
+def losses(summaries: dict, gateway: dict | None = None) -> tuple[int | None, int, dict]:
+    """What the run lost: ``(kernel drops, controller overruns, reasons)``.
+
+    Kernel drops are summed over the nodes' (and the gateway's) sockets, None when
+    no interface reports them (python-can's virtual bus drops nothing); the
+    reasons, one line per node (``{role: text}``), name every drop, every
+    controller overrun and every cylinder-cycle missing from cycles.csv or
+    missing a frame there. Any reason makes a run incomplete."""
+    reasons: dict[str, list[str]] = {}
+    reported = [(role, s) for role, s in summaries.items() if s.get("kernel_drops") is not None]
+    if gateway is not None and gateway.get("kernel_drops") is not None:
+        reported.append(("gateway", gateway))
+    drops = sum(s["kernel_drops"] for _, s in reported) if reported else None
+    for role, s in reported:
+        if s["kernel_drops"]:
+            reasons.setdefault(role, []).append(
+                _drop_reason(role, s["kernel_drops"], s.get("rcvbuf_bytes")))
+    overruns = 0
+    for role, s in summaries.items():
+        n = s.get("controller_overruns") or 0
+        overruns += n
+        if n:
+            reasons.setdefault(role, []).append(
+                f"{role}: the CAN controller reported {_plural(n, 'overrun')} (frames lost "
+                f"in the adapter)")
+    recorder, plant = summaries.get("recorder"), summaries.get("plant", {})
+    if recorder is not None and "rows" in recorder:
+        published = plant.get("cylinder_cycles")
+        if published is not None and recorder["rows"] < published:
+            reasons.setdefault("recorder", []).append(
+                f"recorder: cycles.csv has {recorder['rows']} rows for the plant's "
+                f"{published} cylinder-cycles")
+        if recorder.get("incomplete_rows"):
+            reasons.setdefault("recorder", []).append(
+                f"recorder: cycles.csv has "
+                f"{_plural(recorder['incomplete_rows'], 'incomplete row')} (a frame missing)")
+    return drops, overruns, {role: "; ".join(texts) for role, texts in reasons.items()}
+
+
+def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool,
+              gateway: dict | None = None) -> dict:
+    """The run's summary.json from the nodes' summaries. ``complete`` is false when
+    the caller says so (a node failed, the plant did not finish) and wherever
+    frames or rows were lost (:func:`losses`); ``incomplete`` says why."""
     plant = summaries.get("plant", {})
     ecu = summaries.get("ecu", {})
     host = summaries.get("host", {})
     cycles = plant.get("cylinder_cycles", 0)
     loop_s = plant.get("loop_s")
+    drops, overruns, lost = losses(summaries, gateway)
     return {
         "scenario": sc.name,
         "pace": sc.pace,
-        "complete": complete,
+        "complete": complete and not lost,
+        # why results are missing (node failures are in "errors")
+        "incomplete": lost,
+        # frames the kernel dropped from full receive queues, over all nodes (None:
+        # the interface does not say) and the adapters' overruns (error frames)
+        "kernel_drops": drops,
+        "controller_overruns": overruns,
         "cycles": cycles,
         "engine_cycles": sc.cycles,
         "deadline_misses": ecu.get("deadline_misses"),
@@ -934,7 +1006,8 @@ def cmd_run(args: argparse.Namespace):
                   f"wait(s) for it timed out ({waits['step_holds']} in all): a change landed "
                   f"after its cycle", file=sys.stderr)
     if not summary["complete"]:
-        why = "; ".join(f"{k}: {v}" for k, v in summary["errors"].items())
+        why = "; ".join([f"{k}: {v}" for k, v in summary["errors"].items()]
+                        + list(summary["incomplete"].values()))
         raise UsageError(f"run incomplete ({why or 'the plant did not finish'}); "
                          f"partial results in {out_dir}")
     return summary

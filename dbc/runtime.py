@@ -25,6 +25,22 @@ from dbc.faults import FaultCounters
 
 Clock = Callable[[], float]
 
+# SocketCAN error frames (linux/can/error.h): the error class is in the CAN ID,
+# the controller's problem in data[1].
+CAN_ERR_CRTL = 0x004
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01
+CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+
+
+def is_controller_overrun(msg: can.Message) -> bool:
+    """An error frame in which the CAN controller says its receive or transmit
+    buffer overflowed: frames were lost in the adapter, before any socket.
+    SocketCAN drivers of real controllers send these; python-can's other
+    interfaces report overruns their own way, if at all (not counted)."""
+    return (msg.is_error_frame and bool(msg.arbitration_id & CAN_ERR_CRTL)
+            and len(msg.data) > 1
+            and bool(msg.data[1] & (CAN_ERR_CRTL_RX_OVERFLOW | CAN_ERR_CRTL_TX_OVERFLOW)))
+
 
 class Node(Protocol):
     name: str
@@ -46,7 +62,14 @@ class Node(Protocol):
 
 
 class NodeRunner:
-    """Drives one node on one bus until it finishes or ``stop`` is set."""
+    """Drives one node on one bus until it finishes or ``stop`` is set.
+
+    Its summary adds what the bus lost: ``kernel_drops`` and ``rcvbuf_bytes``
+    where the bus is a :class:`dbc.socketcan_rx.SocketcanRxBus` (frames the
+    kernel dropped from this node's full receive queue, and the queue's size;
+    None on other buses: python-can's virtual bus has unbounded queues and drops
+    nothing), and ``controller_overruns`` (:func:`is_controller_overrun`).
+    """
 
     def __init__(self, node: Node, bus: can.BusABC, clock: Clock = time.monotonic,
                  stop: threading.Event | None = None, idle_s: float = 0.05):
@@ -58,6 +81,7 @@ class NodeRunner:
         self.send_errors = 0
         self.frames_sent = 0
         self.frames_received = 0
+        self.controller_overruns = 0
         self.error: BaseException | None = None
         filters = getattr(node, "can_filters", None)
         if filters is not None:
@@ -91,16 +115,24 @@ class NodeRunner:
                     timeout = self.idle_s if due is None else min(self.idle_s, due - now)
                     msg = self.bus.recv(timeout=max(timeout, 0.0))
                 if msg is not None:
-                    self.frames_received += 1
+                    self._received(msg)
                     self._send(node.on_frame(msg, clock()))
         except BaseException as exc:  # reported by the launcher, never swallowed
             self.error = exc
             raise
 
+    def _received(self, msg: can.Message) -> None:
+        self.frames_received += 1
+        if msg.is_error_frame and is_controller_overrun(msg):
+            self.controller_overruns += 1
+
     def summary(self) -> dict:
         out = dict(self.node.summary())
+        drops = getattr(self.bus, "kernel_drops", None)
         out.update(frames_sent=self.frames_sent, frames_received=self.frames_received,
-                   send_errors=self.send_errors)
+                   send_errors=self.send_errors, kernel_drops=drops,
+                   rcvbuf_bytes=getattr(self.bus, "rcvbuf_bytes", None),
+                   controller_overruns=self.controller_overruns)
         return out
 
 
@@ -240,6 +272,8 @@ class SharedFrameVirtualBus(VirtualBus):
     (so the sender may reuse its object) and that copy is shared by every
     receiver, which is safe because nodes treat received frames as read-only.
     Everything else (channels, queues, filters, ``recv``) is python-can's.
+    The receive queues are unbounded: unlike a SocketCAN socket, this bus never
+    drops a frame, however long a node does not read (no ``kernel_drops``).
     """
 
     _by_queue: dict[int, SharedFrameVirtualBus] = {}

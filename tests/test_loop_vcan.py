@@ -101,11 +101,22 @@ def counters(summary: dict) -> str:
     keys = ("cylinder_cycles", "answer_timeouts", "step_holds", "step_timeouts",
             "spark_missing", "peers_missing", "sparks", "deadline_misses", "late_corrections",
             "estimates", "status", "rows", "incomplete_rows", "frames_sent", "frames_received",
-            "send_errors")
+            "send_errors", "kernel_drops", "rcvbuf_bytes", "controller_overruns")
     nodes = {role: {k: n[k] for k in keys if k in n} | {"faults": n["faults"]["by_message"]}
              for role, n in summary.get("nodes", {}).items()}
     return json.dumps({"wall_s": summary.get("wall_s"), "errors": summary.get("errors"),
-                       "nodes": nodes})
+                       "incomplete": summary.get("incomplete"), "nodes": nodes})
+
+
+def granted_rcvbuf() -> int:
+    """The receive buffer the kernel grants a node here: all of
+    ionspark_launch.receive_buffer_size() as root, else what net.core.rmem_max allows."""
+    wanted = ionspark_launch.receive_buffer_size()
+    if os.geteuid() == 0:
+        return wanted
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    rmem_default = int(Path("/proc/sys/net/core/rmem_default").read_text())
+    return max(min(-(-wanted // 2), rmem_max) * 2, rmem_default)
 
 
 def assert_complete(rc: int, summary: dict | None, out: Path, cycles: int) -> list[dict]:
@@ -123,6 +134,10 @@ def assert_complete(rc: int, summary: dict | None, out: Path, cycles: int) -> li
     assert summary["nodes"]["host"]["estimates"] == cycles, why
     assert summary["nodes"]["recorder"]["incomplete_rows"] == 0, why
     assert all(n["send_errors"] == 0 for n in summary["nodes"].values()), why
+    # nothing lost in the kernel: every node's queue had the size asked for, and held
+    assert summary["incomplete"] == {} and summary["kernel_drops"] == 0, why
+    assert all(n["kernel_drops"] == 0 and n["rcvbuf_bytes"] == granted_rcvbuf()
+               for n in summary["nodes"].values()), why
     logs = {p.name: p.read_text()[-500:] for p in out.glob("*.stderr")}
     assert not logs, f"a node wrote to stderr: {logs}"
     rows = rows_of(out)
@@ -163,9 +178,11 @@ def when_running(out: Path, cycles: int, action, timeout: float = RUN_TIMEOUT_S)
 
 
 def socketcan_bus(channel: str, fd: bool = True):
-    import can
+    """A test's own bus, with the nodes' receive buffer (and drop count)."""
+    from dbc.socketcan_rx import SocketcanRxBus
 
-    return can.Bus(interface="socketcan", channel=channel, fd=fd)
+    return SocketcanRxBus(channel, fd=fd,
+                          receive_buffer_bytes=ionspark_launch.receive_buffer_size())
 
 
 def cantools_cmd() -> list[str]:
@@ -243,9 +260,12 @@ class Wire:
         self.log_path = tmp / "candump.log"
         self.decoded: list[str] = []
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
-        self.dump_log = subprocess.Popen(["candump", "-L", channel], stdout=self._log,
+        # the nodes' receive buffer (-r, which the kernel doubles): cantools decodes
+        # slowly, and a candump blocked on its pipe must not lose frames in the kernel
+        rcvbuf = ["-r", str(ionspark_launch.receive_buffer_size() // 2)]
+        self.dump_log = subprocess.Popen(["candump", *rcvbuf, "-L", channel], stdout=self._log,
                                          stderr=subprocess.DEVNULL)
-        self.dump = subprocess.Popen(["candump", channel], stdout=subprocess.PIPE,
+        self.dump = subprocess.Popen(["candump", *rcvbuf, channel], stdout=subprocess.PIPE,
                                      stderr=subprocess.DEVNULL)
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # its output line by line
         self.decode = subprocess.Popen([*cantools_cmd(), "decode", "--single-line", str(DBC)],
@@ -507,6 +527,79 @@ def test_sigterm_stops_every_node_and_keeps_their_summaries(vcan_channel, tmp_pa
     assert (out / "can.log").stat().st_size > 0
 
 
+def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
+        vcan_channel, tmp_path, monkeypatch):
+    """The recorder with room for 8 frames, frozen (SIGSTOP) for a few cycles while the
+    loop runs on: the kernel drops what its queue cannot hold. The recorder counts the
+    drops (kernel_drops), summary.json sums them and says the run is incomplete, and
+    `ionspark run` exits 2 with one line saying so."""
+    import socket
+
+    from dbc.socketcan_rx import SKB_TRUESIZE, SO_RCVBUFFORCE
+
+    real_open, real_start = ionspark_launch.open_bus, ionspark_launch.start_node
+    procs = {}
+    out = tmp_path / "out"
+    thawed = tmp_path / "thawed"
+
+    def open_bus(args, cfg=None):
+        """In the forked recorder: a queue of 8 frames until the test says it is thawed
+        (then the usual size again, or it may lose the plant's last heartbeat too and
+        wait for the launcher's SIGTERM)."""
+        bus = real_open(args, cfg)
+        if getattr(args, "command", None) != "record":
+            return bus
+        usual = bus.rcvbuf_bytes
+        bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 * SKB_TRUESIZE // 2)
+
+        def thaw():
+            while not thawed.exists():
+                time.sleep(0.02)
+            try:
+                bus.socket.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, usual // 2)
+            except PermissionError:
+                bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, usual // 2)
+
+        threading.Thread(target=thaw, daemon=True).start()
+        return bus
+
+    def start_node(role, *args):
+        procs[role] = real_start(role, *args)
+        return procs[role]
+
+    def freeze():
+        os.kill(procs["recorder"].pid, signal.SIGSTOP)
+        try:
+            deadline = time.monotonic() + RUN_TIMEOUT_S
+            while progress(out) < 6 and time.monotonic() < deadline:
+                time.sleep(0.05)  # 3 cycles: ~40 frames for a queue of 8
+        finally:
+            os.kill(procs["recorder"].pid, signal.SIGCONT)
+            thawed.touch()
+
+    monkeypatch.setattr(ionspark_launch, "open_bus", open_bus)
+    monkeypatch.setattr(ionspark_launch, "start_node", start_node)
+    cycles = 10
+    freezer = when_running(out, 3, freeze)
+    rc, summary = run_loop(out, "--scenario", scenario(tmp_path, cycles), "--interface",
+                           "socketcan", "--channel", vcan_channel, "--quiet", "--no-plots")
+    freezer.join(TOOL_TIMEOUT_S)
+    assert freezer.error is None, freezer.error
+    assert summary is not None and rc == 2, counters(summary)
+    nodes = summary["nodes"]
+    assert nodes["plant"]["finished"] and summary["errors"] == {}, counters(summary)
+    drops = nodes["recorder"]["kernel_drops"]
+    assert drops > 0 and summary["kernel_drops"] == drops  # the other nodes lost nothing
+    assert not summary["complete"]
+    assert summary["incomplete"]["recorder"].startswith(
+        f"recorder lost {drops} frame{'s' if drops > 1 else ''} in the kernel's receive queue")
+    # what it lost is what cycles.csv lacks: whole cycles went while it was frozen
+    assert "cycles.csv" in summary["incomplete"]["recorder"], counters(summary)
+    # it read or lost no more than the others sent (the rest: before it listened, after)
+    sent = sum(n["frames_sent"] for role, n in nodes.items() if role != "recorder")
+    assert nodes["recorder"]["frames_received"] + drops <= sent, counters(summary)
+
+
 def test_an_interface_that_cannot_carry_the_run_is_one_line_and_exit_2(
         vcan_channel, tmp_path, capfd, monkeypatch):
     """No such interface, python-can's configuration naming none, an interface that is
@@ -561,10 +654,13 @@ def test_nodes_as_threads_share_one_connection(vcan_channel, tmp_path):
     injected = []
     stop = threading.Event()
 
+    listener_bus = []
+
     def listen():
         # This thread shares the interpreter with the nodes and may lag behind them: it
         # keeps injecting (every 0.2 s, once it has seen the loop) until the run is over.
         with socketcan_bus(vcan_channel) as bus:
+            listener_bus.append(bus)
             next_at = 0.0
             while True:
                 msg = bus.recv(timeout=0.05)
@@ -590,6 +686,9 @@ def test_nodes_as_threads_share_one_connection(vcan_channel, tmp_path):
     assert rc == 0 and summary["complete"], counters(summary)
     assert summary["bus"]["spawn"] == "threads"
     gateway = summary["gateway"]
+    assert gateway["kernel_drops"] == 0 and gateway["rcvbuf_bytes"] == granted_rcvbuf()
+    assert listener_bus[0].kernel_drops == 0  # it saw every frame the gateway sent
+    assert summary["kernel_drops"] == 0
     assert gateway["echoes_dropped"] == 0  # SocketCAN gives no sender its own frames
     assert gateway["to_bus"] == sum(seen.values()) and gateway["send_errors"] == 0
     assert 1 <= gateway["from_bus"] <= len(injected), (gateway, len(injected))

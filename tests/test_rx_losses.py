@@ -2,11 +2,14 @@
 
 The SocketCAN side itself (a sized receive buffer, the kernel's drop count) is tested on
 a real vcan0 in tests/test_socketcan_rx_vcan.py; here: the buffer's size as derived from
-the DBC and the parsing of recvmsg's control messages.
+the DBC, the parsing of recvmsg's control messages, the node runner's counters, and how
+summary.json and `ionspark run` report losses.
 """
 
 from __future__ import annotations
 
+import itertools
+import json
 import math
 import socket
 import struct
@@ -16,6 +19,13 @@ import can
 
 import ionspark_launch
 from dbc import bus_load, load_contract
+from dbc.runtime import (
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_RX_OVERFLOW,
+    NodeRunner,
+    SharedFrameVirtualBus,
+    is_controller_overrun,
+)
 from dbc.socketcan_rx import (
     SKB_TRUESIZE,
     SO_RXQ_OVFL,
@@ -27,6 +37,7 @@ from dbc.socketcan_rx import (
 from plant.params import LIMITS
 
 SO_TIMESTAMPNS = 35
+_names = (f"test-losses-{i}" for i in itertools.count())
 
 
 # ------------------------------------------------------------------ the buffer's size
@@ -65,3 +76,135 @@ def test_a_short_receive_buffer_is_one_line_saying_how_to_raise_it():
     assert ionspark_launch.rcvbuf_warning(
         SimpleNamespace(channel="vcan0", rcvbuf_wanted=100, rcvbuf_bytes=100)) is None
     assert ionspark_launch.rcvbuf_warning(can.Bus(interface="virtual")) is None
+
+
+# ------------------------------------------------------------------ the node runner
+class Listener:
+    """A node that records what it is given and stops after ``n`` frames."""
+
+    name = "listener"
+
+    def __init__(self, n: int = 10**9):
+        self.n, self.got = n, []
+
+    def start(self, now):
+        return []
+
+    def on_frame(self, msg, now):
+        self.got.append(msg)
+        return [can.Message(arbitration_id=0x123, data=b"\x01")]  # never sent once stopped
+
+    def on_timer(self, now):
+        return []
+
+    def next_timer(self):
+        return None
+
+    @property
+    def finished(self):
+        return len(self.got) >= self.n
+
+    def summary(self):
+        return {"node": self.name}
+
+
+def _overrun(flags: int) -> can.Message:
+    return can.Message(arbitration_id=CAN_ERR_CRTL, is_error_frame=True, is_extended_id=False,
+                       data=bytes([0, flags, 0, 0, 0, 0, 0, 0]))
+
+
+def test_error_frames_reporting_a_controller_overflow_are_counted():
+    assert is_controller_overrun(_overrun(CAN_ERR_CRTL_RX_OVERFLOW))
+    assert is_controller_overrun(_overrun(0x02))  # TX overflow
+    assert not is_controller_overrun(_overrun(0x04))  # RX warning level: nothing lost
+    assert not is_controller_overrun(can.Message(arbitration_id=0x004, data=b"\x00\x01"))
+    channel = next(_names)
+    tx = SharedFrameVirtualBus(channel=channel)
+    rx = SharedFrameVirtualBus(channel=channel)
+    try:
+        for msg in (_overrun(1), can.Message(arbitration_id=0x100), _overrun(4), _overrun(3)):
+            tx.send(msg)
+        runner = NodeRunner(Listener(4), rx)
+        runner.run()
+        s = runner.summary()
+        assert s["controller_overruns"] == 2 and s["frames_received"] == 4
+        # the virtual bus has no kernel queue: nothing to drop, nothing to report
+        assert s["kernel_drops"] is None and s["rcvbuf_bytes"] is None
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+
+
+SC = SimpleNamespace(name="t", pace="lockstep", cycles=24)
+
+
+def _nodes(**changes) -> dict:
+    nodes = {r: {"node": r, "faults": {}, "kernel_drops": 0, "rcvbuf_bytes": 12_575_232,
+                 "controller_overruns": 0} for r in ionspark_launch.ROLES}
+    nodes["plant"]["cylinder_cycles"] = 24
+    nodes["recorder"].update(rows=24, incomplete_rows=0)
+    for key, value in changes.items():
+        role, field = key.split("__")
+        nodes[role][field] = value
+    return nodes
+
+
+def test_a_run_without_losses_is_complete():
+    s = ionspark_launch.summarise(SC, _nodes(), 1.0, {}, True)
+    assert s["complete"] and s["incomplete"] == {}
+    assert s["kernel_drops"] == 0 and s["controller_overruns"] == 0
+    virtual = _nodes()
+    for n in virtual.values():
+        n.update(kernel_drops=None, rcvbuf_bytes=None)
+    s = ionspark_launch.summarise(SC, virtual, 1.0, {}, True)
+    assert s["complete"] and s["kernel_drops"] is None
+
+
+def test_kernel_drops_make_a_run_incomplete_and_say_where():
+    s = ionspark_launch.summarise(SC, _nodes(recorder__kernel_drops=68, host__kernel_drops=2,
+                                             recorder__incomplete_rows=5), 1.0, {}, True)
+    assert not s["complete"] and s["kernel_drops"] == 70
+    rec = s["incomplete"]["recorder"]
+    assert rec.startswith("recorder lost 68 frames in the kernel's receive queue (receive "
+                          "buffer 12575232 bytes, 16374 frames")
+    assert "cycles.csv has 5 incomplete rows" in rec
+    assert s["incomplete"]["host"].startswith("host lost 2 frames")
+    small = ionspark_launch.summarise(SC, _nodes(ecu__kernel_drops=1, ecu__rcvbuf_bytes=425_984),
+                                      1.0, {}, True)
+    assert "425984 bytes of the 12575232 wanted" in small["incomplete"]["ecu"]
+    assert "net.core.rmem_max=6287616" in small["incomplete"]["ecu"]
+
+
+def test_missing_rows_overruns_and_the_gateways_drops_make_a_run_incomplete():
+    s = ionspark_launch.summarise(SC, _nodes(recorder__rows=20), 1.0, {}, True)
+    assert s["incomplete"] == {
+        "recorder": "recorder: cycles.csv has 20 rows for the plant's 24 cylinder-cycles"}
+    s = ionspark_launch.summarise(SC, _nodes(ecu__controller_overruns=1), 1.0, {}, True)
+    assert not s["complete"] and s["controller_overruns"] == 1
+    assert "1 overrun" in s["incomplete"]["ecu"]
+    virtual = _nodes()
+    for n in virtual.values():
+        n.update(kernel_drops=None, rcvbuf_bytes=None)
+    s = ionspark_launch.summarise(SC, virtual, 1.0, {}, True,
+                                  gateway={"kernel_drops": 3, "rcvbuf_bytes": 12_575_232})
+    assert not s["complete"] and s["kernel_drops"] == 3
+    assert s["incomplete"]["gateway"].startswith("gateway lost 3 frames")
+
+
+def test_ionspark_run_says_why_a_run_is_incomplete_in_one_line_and_exits_2(
+        tmp_path, monkeypatch, capsys):
+    import ionspark
+
+    def lossy_run(sc, *args, **kwargs):
+        return ionspark_launch.summarise(sc, _nodes(recorder__kernel_drops=68,
+                                                    plant__cylinder_cycles=0,
+                                                    recorder__rows=0), 1.0, {}, True)
+
+    monkeypatch.setattr(ionspark_launch, "run_threads", lossy_run)
+    rc = ionspark.main(["run", "--cycles", "3", "--quiet", "--no-plots", "--out",
+                        str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1, err
+    assert err[0].startswith("ionspark run: error: run incomplete (recorder lost 68 frames in "
+                             "the kernel's receive queue"), err
+    assert json.loads((tmp_path / "summary.json").read_text())["complete"] is False
