@@ -779,20 +779,31 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     return summary
 
 
+#: The order in which :func:`_stop_all` stops the nodes: the source of every
+#: cycle first, then the nodes that answer it, the recorder last.
+STOP_ORDER = (("plant",), ("ecu", "host", "testcell"), ("recorder",))
+
+
 def _stop_all(procs: dict, grace_s: float = 20.0) -> None:
-    """SIGTERM to every node still running (each then writes its summary), then
-    SIGKILL to any that has not exited within ``grace_s``."""
-    for p in procs.values():
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(deadline - time.monotonic(), 0.1))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    """SIGTERM to every node still running (each then writes its summary), group
+    by group in :data:`STOP_ORDER`, each group waited for (SIGKILL to a node not
+    exited within ``grace_s``) before the next is stopped: nothing is sent once
+    the recorder stops, and it logs what was still queued (``drain_on_stop``),
+    so it has every frame the others sent. Stopped at once, the recorder went
+    first and the plant ran on for cycles it never saw."""
+    for group in STOP_ORDER:
+        group_procs = [procs[r] for r in group if r in procs]
+        for p in group_procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for p in group_procs:
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def _progress_from_file(out_dir: Path) -> int:

@@ -30,6 +30,8 @@ Clock = Callable[[], float]
 CAN_ERR_CRTL = 0x004
 CAN_ERR_CRTL_RX_OVERFLOW = 0x01
 CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+#: How long a stopped node that drains its receive queue (``drain_on_stop``) may read.
+DRAIN_S = 2.0
 
 
 def is_controller_overrun(msg: can.Message) -> bool:
@@ -69,6 +71,8 @@ class NodeRunner:
     kernel dropped from this node's full receive queue, and the queue's size;
     None on other buses: python-can's virtual bus has unbounded queues and drops
     nothing), and ``controller_overruns`` (:func:`is_controller_overrun`).
+    A node whose ``drain_on_stop`` is true (the recorder: it only listens) is
+    given, after it stopped, the frames already waiting in its queue.
     """
 
     def __init__(self, node: Node, bus: can.BusABC, clock: Clock = time.monotonic,
@@ -117,6 +121,8 @@ class NodeRunner:
                 if msg is not None:
                     self._received(msg)
                     self._send(node.on_frame(msg, clock()))
+            if getattr(node, "drain_on_stop", False):
+                self._drain()
         except BaseException as exc:  # reported by the launcher, never swallowed
             self.error = exc
             raise
@@ -125,6 +131,18 @@ class NodeRunner:
         self.frames_received += 1
         if msg.is_error_frame and is_controller_overrun(msg):
             self.controller_overruns += 1
+
+    def _drain(self) -> None:
+        """The frames already queued when the node stopped (a stop at SIGTERM comes
+        while others' last frames wait unread), for at most :data:`DRAIN_S`;
+        what the node answers is not sent."""
+        deadline = self.clock() + DRAIN_S
+        while self.clock() < deadline:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self._received(msg)
+            self.node.on_frame(msg, self.clock())
 
     def summary(self) -> dict:
         out = dict(self.node.summary())
@@ -217,6 +235,9 @@ class NodeBase:
 
     name = ""
     dbc_node = ""
+    #: True for a node that only listens: after it stopped, the runner gives it
+    #: the frames still waiting in its receive queue (:meth:`NodeRunner._drain`).
+    drain_on_stop = False
 
     def __init__(self, classic: bool | None = False, heartbeat_period_s: float = 0.1,
                  rx_classic: bool | None | str = "same") -> None:

@@ -46,6 +46,7 @@ def ecu_status(s: dict) -> str:
 class RecorderNode(NodeBase):
     name = "recorder"
     dbc_node = "Recorder"
+    drain_on_stop = True  # stopped (SIGTERM), it still logs what was already queued
 
     def __init__(self, out_dir: str | Path | None, classic: bool = False, channel: str = "can0",
                  heartbeat_period_s: float = 0.1, drain_s: float = 0.2):

@@ -523,7 +523,13 @@ def test_sigterm_stops_every_node_and_keeps_their_summaries(vcan_channel, tmp_pa
     assert all(not n["finished"] for n in summary["nodes"].values())
     done = summary["nodes"]["plant"]["cylinder_cycles"]
     assert 3 <= done < 400 and summary["cycles"] == done
-    assert len(rows_of(out)) >= done
+    # The plant is stopped first and the recorder last, after reading what was queued:
+    # it has a row for every cycle the plant published (stopped together, the recorder
+    # could go first while the plant ran on for cycles it never saw). Only the cycle cut
+    # short may lack frames.
+    assert len(rows_of(out)) >= done, counters(summary)
+    assert summary["kernel_drops"] == 0, counters(summary)
+    assert summary["nodes"]["recorder"]["incomplete_rows"] <= 1, counters(summary)
     assert (out / "can.log").stat().st_size > 0
 
 

@@ -2,8 +2,8 @@
 
 The SocketCAN side itself (a sized receive buffer, the kernel's drop count) is tested on
 a real vcan0 in tests/test_socketcan_rx_vcan.py; here: the buffer's size as derived from
-the DBC, the parsing of recvmsg's control messages, the node runner's counters, and how
-summary.json and `ionspark run` report losses.
+the DBC, the parsing of recvmsg's control messages, the node runner's counters and drain,
+the launcher's stop order, and how summary.json and `ionspark run` report losses.
 """
 
 from __future__ import annotations
@@ -11,11 +11,14 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import signal
 import socket
 import struct
+import subprocess
 from types import SimpleNamespace
 
 import can
+import pytest
 
 import ionspark_launch
 from dbc import bus_load, load_contract
@@ -84,8 +87,8 @@ class Listener:
 
     name = "listener"
 
-    def __init__(self, n: int = 10**9):
-        self.n, self.got = n, []
+    def __init__(self, n: int = 10**9, drain_on_stop: bool = False):
+        self.n, self.got, self.drain_on_stop = n, [], drain_on_stop
 
     def start(self, now):
         return []
@@ -133,6 +136,76 @@ def test_error_frames_reporting_a_controller_overflow_are_counted():
     finally:
         tx.shutdown()
         rx.shutdown()
+
+
+@pytest.mark.parametrize("drain", [True, False])
+def test_a_listener_stopped_still_gets_the_frames_already_queued(drain):
+    channel = next(_names)
+    tx = SharedFrameVirtualBus(channel=channel)
+    rx = SharedFrameVirtualBus(channel=channel)
+    for i in range(5):
+        tx.send(can.Message(arbitration_id=0x200 + i))
+    other = SharedFrameVirtualBus(channel=channel)  # would hear what the node answers
+    try:
+        node = Listener(drain_on_stop=drain)
+        runner = NodeRunner(node, rx)
+        runner.stop.set()  # SIGTERM before it read anything
+        runner.run()
+        assert [m.arbitration_id for m in node.got] == ([0x200 + i for i in range(5)]
+                                                        if drain else [])
+        assert runner.frames_received == len(node.got)
+        assert runner.frames_sent == 0 and other.recv(timeout=0.0) is None  # answers dropped
+    finally:
+        for b in (tx, rx, other):
+            b.shutdown()
+
+
+def test_the_recorder_is_the_node_that_drains():
+    from pc_host.recorder import RecorderNode
+    from plant.node import PlantNode
+
+    assert RecorderNode.drain_on_stop and not PlantNode.drain_on_stop
+
+
+# ------------------------------------------------------------------ the launcher
+class FakeProc:
+    """The part of Popen that _stop_all uses; exits one poll after its SIGTERM."""
+
+    def __init__(self, role: str, log: list):
+        self.role, self.log, self.code, self.term = role, log, None, False
+
+    def poll(self):
+        if self.term and self.code is None:
+            self.code = 0
+            self.log.append(("exited", self.role))
+        return self.code
+
+    def send_signal(self, sig):
+        assert sig == signal.SIGTERM
+        self.log.append(("term", self.role))
+        self.term = True
+
+    def wait(self, timeout=None):
+        if self.poll() is None:
+            raise subprocess.TimeoutExpired(self.role, timeout)
+        return self.code
+
+    def kill(self):
+        self.code = -9
+
+
+def test_nodes_stop_plant_first_and_recorder_last_each_group_waited_for():
+    log: list = []
+    procs = {r: FakeProc(r, log) for r in ionspark_launch.ROLES}  # start order
+    ionspark_launch._stop_all(procs)
+    assert sorted(r for g in ionspark_launch.STOP_ORDER for r in g) == sorted(
+        ionspark_launch.ROLES)
+    assert log[:2] == [("term", "plant"), ("exited", "plant")]
+    assert log[-2:] == [("term", "recorder"), ("exited", "recorder")]
+    middle = log[2:-2]
+    assert [e for e in middle if e[0] == "term"] == [("term", r) for r in ("ecu", "host",
+                                                                           "testcell")]
+    assert len(middle) == 6
 
 
 SC = SimpleNamespace(name="t", pace="lockstep", cycles=24)
