@@ -177,6 +177,20 @@ def when_running(out: Path, cycles: int, action, timeout: float = RUN_TIMEOUT_S)
     return thread
 
 
+def node_processes(monkeypatch) -> dict:
+    """The node processes of the next run in this process, by role, as they start
+    (ionspark_launch.start_node wrapped), for a test that signals one of them."""
+    procs = {}
+    real_start = ionspark_launch.start_node
+
+    def start_node(role, *args):
+        procs[role] = real_start(role, *args)
+        return procs[role]
+
+    monkeypatch.setattr(ionspark_launch, "start_node", start_node)
+    return procs
+
+
 def socketcan_bus(channel: str, fd: bool = True):
     """A test's own bus, with the nodes' receive buffer (and drop count)."""
     from dbc.socketcan_rx import SocketcanRxBus
@@ -454,21 +468,32 @@ def test_injected_garbage_is_counted_and_crashes_nothing(vcan_channel, tmp_path,
         "1F5A5A20##1" + "11" * 24,  # unknown extended ID, CAN FD with BRS
     ]
 
+    procs = node_processes(monkeypatch)
+
     def inject():
         import can
 
-        # First, in one burst from python-can, what the plant must count: it is the first
-        # node to stop, and each cansend below is a process start (slow in the guest).
-        bad_crc = can.Message(arbitration_id=host_id, is_extended_id=False, data=bytes(data))
-        short_spark = can.Message(arbitration_id=spark_id, is_extended_id=False,
-                                  data=b"\x01\x02")  # EcuSpark of 2 bytes: bad length
-        with socketcan_bus(vcan_channel) as bus:
-            for msg in (bad_crc, short_spark, bad_crc):
-                bus.send(msg, timeout=1.0)
-        injected_by_cycle.append(progress(out))
-        for frame in injected:
-            subprocess.run([cansend, vcan_channel, frame], check=True, timeout=TOOL_TIMEOUT_S)
-        injected_by_cycle.append(progress(out))
+        # The plant is frozen while the frames go in, so that the loop cannot end before
+        # the recorder has them all: a cansend is a process start (slow in a guest), and
+        # a fast loop can be over between the two. Its socket keeps what comes meanwhile.
+        os.kill(procs["plant"].pid, signal.SIGSTOP)
+        try:
+            # First, in one burst from python-can, what the plant must count: it is the
+            # first node to stop.
+            bad_crc = can.Message(arbitration_id=host_id, is_extended_id=False,
+                                  data=bytes(data))
+            short_spark = can.Message(arbitration_id=spark_id, is_extended_id=False,
+                                      data=b"\x01\x02")  # EcuSpark of 2 bytes: bad length
+            with socketcan_bus(vcan_channel) as bus:
+                for msg in (bad_crc, short_spark, bad_crc):
+                    bus.send(msg, timeout=1.0)
+            injected_by_cycle.append(progress(out))
+            for frame in injected:
+                subprocess.run([cansend, vcan_channel, frame], check=True,
+                               timeout=TOOL_TIMEOUT_S)
+            injected_by_cycle.append(progress(out))
+        finally:
+            os.kill(procs["plant"].pid, signal.SIGCONT)
 
     home = tmp_path / "home"
     home.mkdir()
@@ -476,7 +501,6 @@ def test_injected_garbage_is_counted_and_crashes_nothing(vcan_channel, tmp_path,
     monkeypatch.setenv("HOME", str(home))
     monkeypatch.delenv("CAN_INTERFACE", raising=False)
     monkeypatch.delenv("CAN_CHANNEL", raising=False)
-    # Long enough that the recorder is still listening when the last cansend is done.
     cycles = 30
     injected_by_cycle: list[int] = []
     out = tmp_path / "out"
@@ -543,8 +567,8 @@ def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
 
     from dbc.socketcan_rx import SKB_TRUESIZE, SO_RCVBUFFORCE
 
-    real_open, real_start = ionspark_launch.open_bus, ionspark_launch.start_node
-    procs = {}
+    real_open = ionspark_launch.open_bus
+    procs = node_processes(monkeypatch)
     out = tmp_path / "out"
     thawed = tmp_path / "thawed"
 
@@ -569,10 +593,6 @@ def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
         threading.Thread(target=thaw, daemon=True).start()
         return bus
 
-    def start_node(role, *args):
-        procs[role] = real_start(role, *args)
-        return procs[role]
-
     def freeze():
         os.kill(procs["recorder"].pid, signal.SIGSTOP)
         try:
@@ -584,7 +604,6 @@ def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
             thawed.touch()
 
     monkeypatch.setattr(ionspark_launch, "open_bus", open_bus)
-    monkeypatch.setattr(ionspark_launch, "start_node", start_node)
     cycles = 10
     freezer = when_running(out, 3, freeze)
     rc, summary = run_loop(out, "--scenario", scenario(tmp_path, cycles), "--interface",
