@@ -108,15 +108,37 @@ def counters(summary: dict) -> str:
                        "incomplete": summary.get("incomplete"), "nodes": nodes})
 
 
+def has_net_admin() -> bool:
+    """CAP_NET_ADMIN (root's, usually): SO_RCVBUFFORCE may exceed net.core.rmem_max."""
+    caps = next(line for line in Path("/proc/self/status").read_text().splitlines()
+                if line.startswith("CapEff:"))
+    return bool(int(caps.split()[1], 16) >> 12 & 1)
+
+
 def granted_rcvbuf() -> int:
     """The receive buffer the kernel grants a node here: all of
-    ionspark_launch.receive_buffer_size() as root, else what net.core.rmem_max allows."""
+    ionspark_launch.receive_buffer_size() with CAP_NET_ADMIN (root), else what
+    net.core.rmem_max allows."""
     wanted = ionspark_launch.receive_buffer_size()
-    if os.geteuid() == 0:
+    if has_net_admin():
         return wanted
     rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
     rmem_default = int(Path("/proc/sys/net/core/rmem_default").read_text())
     return max(min(-(-wanted // 2), rmem_max) * 2, rmem_default)
+
+
+def node_logs(out: Path) -> dict[str, str]:
+    """What the nodes wrote to stderr (the tail of each), less the line each writes
+    where the kernel grants a smaller receive buffer than asked for (not root, and
+    net.core.rmem_max too small: natively, as a normal user)."""
+    short = granted_rcvbuf() < ionspark_launch.receive_buffer_size()
+    logs = {}
+    for p in out.glob("*.stderr"):
+        lines = [line for line in p.read_text().splitlines()
+                 if not (short and "net.core.rmem_max" in line)]
+        if lines:
+            logs[p.name] = "\n".join(lines)[-500:]
+    return logs
 
 
 def assert_complete(rc: int, summary: dict | None, out: Path, cycles: int) -> list[dict]:
@@ -138,7 +160,7 @@ def assert_complete(rc: int, summary: dict | None, out: Path, cycles: int) -> li
     assert summary["incomplete"] == {} and summary["kernel_drops"] == 0, why
     assert all(n["kernel_drops"] == 0 and n["rcvbuf_bytes"] == granted_rcvbuf()
                for n in summary["nodes"].values()), why
-    logs = {p.name: p.read_text()[-500:] for p in out.glob("*.stderr")}
+    logs = node_logs(out)
     assert not logs, f"a node wrote to stderr: {logs}"
     rows = rows_of(out)
     assert [int(r["cycle"]) for r in rows] == list(range(cycles))  # one cylinder, no gaps

@@ -8,7 +8,6 @@ the host kernel has no vcan. Every wait is bounded.
 from __future__ import annotations
 
 import argparse
-import os
 import socket
 import time
 from pathlib import Path
@@ -40,7 +39,9 @@ def _read_all(bus: can.BusABC, settle_s: float = 0.5) -> list[can.Message]:
 def _granted(wanted: int) -> int:
     """The SO_RCVBUF the kernel grants for ``wanted`` here: all of it with
     CAP_NET_ADMIN (root), else at most twice net.core.rmem_max."""
-    if os.geteuid() == 0:
+    caps = next(line for line in Path("/proc/self/status").read_text().splitlines()
+                if line.startswith("CapEff:"))
+    if int(caps.split()[1], 16) >> 12 & 1:  # CAP_NET_ADMIN
         return wanted
     rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
     return max(min(-(-wanted // 2), rmem_max) * 2, int(
