@@ -241,9 +241,52 @@ class _CanLogCapture(logging.Handler):
             logging.getLogger(r.name).handle(r)
 
 
+def receive_buffer_size() -> int:
+    """The SocketCAN receive buffer every node asks for: the DBC's busiest schedule
+    (8 cylinders, classic CAN) at the plant model's top speed, for
+    :data:`dbc.socketcan_rx.STALL_S` without reading
+    (:func:`dbc.socketcan_rx.receive_buffer_bytes`: 12,575,232 bytes)."""
+    from dbc.socketcan_rx import receive_buffer_bytes
+    from plant.params import LIMITS
+
+    return receive_buffer_bytes(LIMITS.rpm_max)
+
+
+def _make_bus(cfg: dict) -> can.BusABC:
+    """``can.Bus(**cfg)``; on SocketCAN the same arguments (python-can's
+    configuration merged in as ``can.Bus`` does) open a
+    :class:`dbc.socketcan_rx.SocketcanRxBus`, with its receive buffer sized
+    (:func:`receive_buffer_size`) and the kernel's drops counted."""
+    if cfg["interface"] != "socketcan":
+        return can.Bus(**cfg)
+    from dbc.socketcan_rx import SocketcanRxBus
+
+    kwargs = can.util.load_config(config=cfg)
+    del kwargs["interface"]
+    channel = kwargs.pop("channel", "")
+    kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
+    return SocketcanRxBus(channel, **kwargs)
+
+
+def rcvbuf_warning(bus: can.BusABC) -> str | None:
+    """One line when the kernel granted ``bus`` a smaller receive buffer than it
+    asked for (not root, ``net.core.rmem_max`` too small), saying how to raise it."""
+    wanted, got = getattr(bus, "rcvbuf_wanted", None), getattr(bus, "rcvbuf_bytes", None)
+    if wanted is None or got is None or got >= wanted:
+        return None
+    from dbc.socketcan_rx import SKB_TRUESIZE, STALL_S
+
+    frames = -(-got // SKB_TRUESIZE)  # it takes a frame while it holds less than got
+    return (f"ionspark: {bus.channel}: receive buffer {got} bytes ({frames} frames),"
+            f" {wanted} wanted ({STALL_S:g} s of the busiest traffic): the kernel may drop"
+            f" frames while a node is busy (counted in kernel_drops); run as root or raise"
+            f" the limit: sudo sysctl -w net.core.rmem_max={bus.rmem_max_needed}")
+
+
 def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
     """A python-can bus from the command line (or python-can's own config); any
-    failure is one line (a :class:`UsageError`, exit 2) saying what to do."""
+    failure is one line (a :class:`UsageError`, exit 2) saying what to do. On
+    SocketCAN, a receive buffer smaller than needed is one line on stderr."""
     cfg = dict(cfg or bus_config(args))
     where = f"cannot open CAN interface {cfg['interface']!r}" + (
         f" channel {cfg['channel']!r}" if "channel" in cfg else "")
@@ -253,7 +296,7 @@ def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
             raise UsageError(f"{where}: {problem}")
     with _CanLogCapture() as said:
         try:
-            bus = can.Bus(**cfg)
+            bus = _make_bus(cfg)
         except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
             hint = ""
             if cfg["interface"] == "socketcan" and getattr(exc, "errno", None) == 97:
@@ -267,6 +310,9 @@ def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
     if error is not None:
         raise UsageError(error)
     said.replay()
+    warning = rcvbuf_warning(bus)
+    if warning:
+        print(warning, file=sys.stderr)
     return bus
 
 
@@ -390,7 +436,10 @@ class Gateway:
             t.join(5.0)
         self.virtual.shutdown()
         return {"to_bus": self.to_bus, "from_bus": self.from_bus,
-                "echoes_dropped": self.echoes, "send_errors": self.send_errors}
+                "echoes_dropped": self.echoes, "send_errors": self.send_errors,
+                # what the interface lost before the gateway read it (None: not told)
+                "kernel_drops": getattr(self.real, "kernel_drops", None),
+                "rcvbuf_bytes": getattr(self.real, "rcvbuf_bytes", None)}
 
 
 @contextlib.contextmanager
@@ -470,7 +519,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
         errors["gateway"] = repr(gateway.error)
     nodes["recorder"].write()
     summary = summarise(sc, {r: runners[r].summary() for r in ROLES}, wall, errors,
-                        complete=plant.finished and not errors)
+                        complete=plant.finished and not errors, gateway=counts)
     if counts is not None:
         summary["gateway"] = counts
     summary["threads_cpu"] = cpu  # the CPU the node threads were pinned to, or None
@@ -732,20 +781,31 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     return summary
 
 
+#: The order in which :func:`_stop_all` stops the nodes: the source of every
+#: cycle first, then the nodes that answer it, the recorder last.
+STOP_ORDER = (("plant",), ("ecu", "host", "testcell"), ("recorder",))
+
+
 def _stop_all(procs: dict, grace_s: float = 20.0) -> None:
-    """SIGTERM to every node still running (each then writes its summary), then
-    SIGKILL to any that has not exited within ``grace_s``."""
-    for p in procs.values():
-        if p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                p.send_signal(signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for p in procs.values():
-        try:
-            p.wait(timeout=max(deadline - time.monotonic(), 0.1))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+    """SIGTERM to every node still running (each then writes its summary), group
+    by group in :data:`STOP_ORDER`, each group waited for (SIGKILL to a node not
+    exited within ``grace_s``) before the next is stopped: nothing is sent once
+    the recorder stops, and it logs what was still queued (``drain_on_stop``),
+    so it has every frame the others sent. Stopped at once, the recorder went
+    first and the plant ran on for cycles it never saw."""
+    for group in STOP_ORDER:
+        group_procs = [procs[r] for r in group if r in procs]
+        for p in group_procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for p in group_procs:
+            try:
+                p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 def _progress_from_file(out_dir: Path) -> int:
@@ -756,16 +816,85 @@ def _progress_from_file(out_dir: Path) -> int:
 
 
 # ------------------------------------------------------------------ results
-def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool) -> dict:
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def _drop_reason(who: str, drops: int, rcvbuf: int | None) -> str:
+    from dbc.socketcan_rx import SKB_TRUESIZE
+
+    text = f"{who} lost {_plural(drops, 'frame')} in the kernel's receive queue"
+    if rcvbuf is None:
+        return text
+    wanted = receive_buffer_size()
+    if rcvbuf < wanted:
+        return (f"{text} (receive buffer {rcvbuf} bytes of the {wanted} wanted: run as root "
+                f"or sudo sysctl -w net.core.rmem_max={-(-wanted // 2)})")
+    frames = -(-rcvbuf // SKB_TRUESIZE)
+    return (f"{text} (receive buffer {rcvbuf} bytes, {frames} frames: the node did not read"
+            f" for longer than that)")
+
+
+def losses(summaries: dict, gateway: dict | None = None) -> tuple[int | None, int, dict]:
+    """What the run lost: ``(kernel drops, controller overruns, reasons)``.
+
+    Kernel drops are summed over the nodes' (and the gateway's) sockets, None when
+    no interface reports them (python-can's virtual bus drops nothing); the
+    reasons, one line per node (``{role: text}``), name every drop, every
+    controller overrun and every cylinder-cycle missing from cycles.csv or
+    missing a frame there. Any reason makes a run incomplete."""
+    reasons: dict[str, list[str]] = {}
+    reported = [(role, s) for role, s in summaries.items() if s.get("kernel_drops") is not None]
+    if gateway is not None and gateway.get("kernel_drops") is not None:
+        reported.append(("gateway", gateway))
+    drops = sum(s["kernel_drops"] for _, s in reported) if reported else None
+    for role, s in reported:
+        if s["kernel_drops"]:
+            reasons.setdefault(role, []).append(
+                _drop_reason(role, s["kernel_drops"], s.get("rcvbuf_bytes")))
+    overruns = 0
+    for role, s in summaries.items():
+        n = s.get("controller_overruns") or 0
+        overruns += n
+        if n:
+            reasons.setdefault(role, []).append(
+                f"{role}: the CAN controller reported {_plural(n, 'overrun')} (frames lost "
+                f"in the adapter)")
+    recorder, plant = summaries.get("recorder"), summaries.get("plant", {})
+    if recorder is not None and "rows" in recorder:
+        published = plant.get("cylinder_cycles")
+        if published is not None and recorder["rows"] < published:
+            reasons.setdefault("recorder", []).append(
+                f"recorder: cycles.csv has {recorder['rows']} rows for the plant's "
+                f"{published} cylinder-cycles")
+        if recorder.get("incomplete_rows"):
+            reasons.setdefault("recorder", []).append(
+                f"recorder: cycles.csv has "
+                f"{_plural(recorder['incomplete_rows'], 'incomplete row')} (a frame missing)")
+    return drops, overruns, {role: "; ".join(texts) for role, texts in reasons.items()}
+
+
+def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool,
+              gateway: dict | None = None) -> dict:
+    """The run's summary.json from the nodes' summaries. ``complete`` is false when
+    the caller says so (a node failed, the plant did not finish) and wherever
+    frames or rows were lost (:func:`losses`); ``incomplete`` says why."""
     plant = summaries.get("plant", {})
     ecu = summaries.get("ecu", {})
     host = summaries.get("host", {})
     cycles = plant.get("cylinder_cycles", 0)
     loop_s = plant.get("loop_s")
+    drops, overruns, lost = losses(summaries, gateway)
     return {
         "scenario": sc.name,
         "pace": sc.pace,
-        "complete": complete,
+        "complete": complete and not lost,
+        # why results are missing (node failures are in "errors")
+        "incomplete": lost,
+        # frames the kernel dropped from full receive queues, over all nodes (None:
+        # the interface does not say) and the adapters' overruns (error frames)
+        "kernel_drops": drops,
+        "controller_overruns": overruns,
         "cycles": cycles,
         "engine_cycles": sc.cycles,
         "deadline_misses": ecu.get("deadline_misses"),
@@ -890,7 +1019,8 @@ def cmd_run(args: argparse.Namespace):
                   f"wait(s) for it timed out ({waits['step_holds']} in all): a change landed "
                   f"after its cycle", file=sys.stderr)
     if not summary["complete"]:
-        why = "; ".join(f"{k}: {v}" for k, v in summary["errors"].items())
+        why = "; ".join([f"{k}: {v}" for k, v in summary["errors"].items()]
+                        + list(summary["incomplete"].values()))
         raise UsageError(f"run incomplete ({why or 'the plant did not finish'}); "
                          f"partial results in {out_dir}")
     return summary

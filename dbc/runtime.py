@@ -26,6 +26,24 @@ from dbc.plausibility import CycleWindow
 
 Clock = Callable[[], float]
 
+# SocketCAN error frames (linux/can/error.h): the error class is in the CAN ID,
+# the controller's problem in data[1].
+CAN_ERR_CRTL = 0x004
+CAN_ERR_CRTL_RX_OVERFLOW = 0x01
+CAN_ERR_CRTL_TX_OVERFLOW = 0x02
+#: How long a stopped node that drains its receive queue (``drain_on_stop``) may read.
+DRAIN_S = 2.0
+
+
+def is_controller_overrun(msg: can.Message) -> bool:
+    """An error frame in which the CAN controller says its receive or transmit
+    buffer overflowed: frames were lost in the adapter, before any socket.
+    SocketCAN drivers of real controllers send these; python-can's other
+    interfaces report overruns their own way, if at all (not counted)."""
+    return (msg.is_error_frame and bool(msg.arbitration_id & CAN_ERR_CRTL)
+            and len(msg.data) > 1
+            and bool(msg.data[1] & (CAN_ERR_CRTL_RX_OVERFLOW | CAN_ERR_CRTL_TX_OVERFLOW)))
+
 
 class Node(Protocol):
     name: str
@@ -47,7 +65,16 @@ class Node(Protocol):
 
 
 class NodeRunner:
-    """Drives one node on one bus until it finishes or ``stop`` is set."""
+    """Drives one node on one bus until it finishes or ``stop`` is set.
+
+    Its summary adds what the bus lost: ``kernel_drops`` and ``rcvbuf_bytes``
+    where the bus is a :class:`dbc.socketcan_rx.SocketcanRxBus` (frames the
+    kernel dropped from this node's full receive queue, and the queue's size;
+    None on other buses: python-can's virtual bus has unbounded queues and drops
+    nothing), and ``controller_overruns`` (:func:`is_controller_overrun`).
+    A node whose ``drain_on_stop`` is true (the recorder: it only listens) is
+    given, after it stopped, the frames already waiting in its queue.
+    """
 
     def __init__(self, node: Node, bus: can.BusABC, clock: Clock = time.monotonic,
                  stop: threading.Event | None = None, idle_s: float = 0.05):
@@ -59,6 +86,7 @@ class NodeRunner:
         self.send_errors = 0
         self.frames_sent = 0
         self.frames_received = 0
+        self.controller_overruns = 0
         self.error: BaseException | None = None
         filters = getattr(node, "can_filters", None)
         if filters is not None:
@@ -92,16 +120,38 @@ class NodeRunner:
                     timeout = self.idle_s if due is None else min(self.idle_s, due - now)
                     msg = self.bus.recv(timeout=max(timeout, 0.0))
                 if msg is not None:
-                    self.frames_received += 1
+                    self._received(msg)
                     self._send(node.on_frame(msg, clock()))
+            if getattr(node, "drain_on_stop", False):
+                self._drain()
         except BaseException as exc:  # reported by the launcher, never swallowed
             self.error = exc
             raise
 
+    def _received(self, msg: can.Message) -> None:
+        self.frames_received += 1
+        if msg.is_error_frame and is_controller_overrun(msg):
+            self.controller_overruns += 1
+
+    def _drain(self) -> None:
+        """The frames already queued when the node stopped (a stop at SIGTERM comes
+        while others' last frames wait unread), for at most :data:`DRAIN_S`;
+        what the node answers is not sent."""
+        deadline = self.clock() + DRAIN_S
+        while self.clock() < deadline:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self._received(msg)
+            self.node.on_frame(msg, self.clock())
+
     def summary(self) -> dict:
         out = dict(self.node.summary())
+        drops = getattr(self.bus, "kernel_drops", None)
         out.update(frames_sent=self.frames_sent, frames_received=self.frames_received,
-                   send_errors=self.send_errors)
+                   send_errors=self.send_errors, kernel_drops=drops,
+                   rcvbuf_bytes=getattr(self.bus, "rcvbuf_bytes", None),
+                   controller_overruns=self.controller_overruns)
         return out
 
 
@@ -185,6 +235,9 @@ class NodeBase:
 
     name = ""
     dbc_node = ""
+    #: True for a node that only listens: after it stopped, the runner gives it
+    #: the frames still waiting in its receive queue (:meth:`NodeRunner._drain`).
+    drain_on_stop = False
 
     def __init__(self, classic: bool | None = False, heartbeat_period_s: float = 0.1,
                  rx_classic: bool | None | str = "same",
@@ -243,6 +296,8 @@ class SharedFrameVirtualBus(VirtualBus):
     (so the sender may reuse its object) and that copy is shared by every
     receiver, which is safe because nodes treat received frames as read-only.
     Everything else (channels, queues, filters, ``recv``) is python-can's.
+    The receive queues are unbounded: unlike a SocketCAN socket, this bus never
+    drops a frame, however long a node does not read (no ``kernel_drops``).
     """
 
     _by_queue: dict[int, SharedFrameVirtualBus] = {}
