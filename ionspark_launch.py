@@ -125,11 +125,11 @@ def make_node(role: str, sc, configs: dict, classic: bool, out_dir: Path | None,
     if role == "testcell":
         from pc_host.testcell import TestCellNode
 
-        return TestCellNode(sc.testcell, list(sc.timeline), classic)
+        return TestCellNode(sc.testcell, list(sc.timeline), classic, pace=sc.pace)
     if role == "recorder":
         from pc_host.recorder import RecorderNode
 
-        return RecorderNode(out_dir, classic, channel=channel)
+        return RecorderNode(out_dir, classic, channel=channel, pace=sc.pace)
     raise UsageError(f"unknown node {role!r}")
 
 

@@ -22,6 +22,7 @@ from can.interfaces.virtual import VirtualBus, channels_lock
 from dbc.buffers import extend_from_cycle
 from dbc.e2e import Checker, Encoder
 from dbc.faults import FaultCounters
+from dbc.peers import PeerWatch
 
 Clock = Callable[[], float]
 
@@ -101,6 +102,12 @@ class NodeRunner:
         out = dict(self.node.summary())
         out.update(frames_sent=self.frames_sent, frames_received=self.frames_received,
                    send_errors=self.send_errors)
+        peers = getattr(self.node, "peers", None)
+        if peers is not None:  # who it heard, and who went silent (dbc.peers)
+            out["peers"] = peers.summary()
+        reason = getattr(self.node, "stop_reason", None)
+        if reason is not None:
+            out["stop_reason"] = reason
         return out
 
 
@@ -181,13 +188,18 @@ class NodeBase:
     A subclass sets ``name`` (its launcher role) and ``dbc_node`` (its name in
     the DBC, which decides what its checker accepts), calls ``super().__init__``
     and implements ``on_frame``/``on_timer``/``summary``.
+
+    Its peers' heartbeats are watched (:class:`dbc.peers.PeerWatch`, against the
+    ``pace`` of the run): the node passes every frame it accepted to :meth:`heard`
+    and asks :meth:`peers_gone` in ``on_timer``, then decides what a silent peer
+    means for it.
     """
 
     name = ""
     dbc_node = ""
 
     def __init__(self, classic: bool | None = False, heartbeat_period_s: float = 0.1,
-                 rx_classic: bool | None | str = "same") -> None:
+                 rx_classic: bool | None | str = "same", pace: str = "lockstep") -> None:
         self.classic = classic
         self.faults = FaultCounters()
         self.rx = Checker(self.dbc_node, classic=classic if rx_classic == "same" else rx_classic,
@@ -196,14 +208,27 @@ class NodeBase:
         self.timers = Timers()
         self.heartbeat_period_s = heartbeat_period_s
         self.heartbeat: Heartbeat | None = None
+        self.peers = PeerWatch(self.rx.contract, self.dbc_node, pace)
+        self.stop_reason: str | None = None
         self._stopped = False
 
     @property
     def finished(self) -> bool:
         return self._stopped
 
-    def stop(self) -> None:
+    def stop(self, reason: str | None = None) -> None:
         self._stopped = True
+        self.stop_reason = reason
+
+    def heard(self, rx, now: float) -> bool:
+        """An accepted frame (a :class:`dbc.e2e.Rx`), for the peer watch: True if it
+        was a peer's heartbeat."""
+        return self.peers.heard(rx.name, rx.signals, now)
+
+    def peers_gone(self, now: float) -> list[str]:
+        """The peers (DBC node names) silent for the pace's dead-peer time since the
+        last call, each reported once (see :mod:`dbc.peers`)."""
+        return self.peers.check(now)
 
     def next_timer(self) -> float | None:
         times = [t for t in (self.timers.next_time(),

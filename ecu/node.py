@@ -10,6 +10,10 @@ closed loop from its FromCycle on.
 In lockstep, when the host's correction of the cylinder's previous cycle has
 not arrived yet, the ECU waits for it up to ``lockstep_timeout_s`` before it
 fires; in real time it never waits (a missing correction is a deadline miss).
+
+A silent host is the watchdog's (base map after ``watchdog_cycles``); a plant
+whose heartbeat has stopped (:mod:`dbc.peers`) ends the ECU: nothing is left to
+fire.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ class EcuNode(NodeBase):
 
     def __init__(self, config: EcuConfig, pace: str = "lockstep", classic: bool = False,
                  base_map: BaseMap | None = None):
-        super().__init__(classic, config.heartbeat_period_s)
+        super().__init__(classic, config.heartbeat_period_s, pace=pace)
         self.cfg = config
         self.pace = pace
         self.logic = SparkLogic(config, base_map or BaseMap.load(config.base_map))
@@ -58,6 +62,9 @@ class EcuNode(NodeBase):
 
     def on_timer(self, now: float):
         out = self.heartbeat_due(now, "degraded" if any(self.in_fallback.values()) else "running")
+        if "Plant" in self.peers_gone(now):
+            self.stop("the plant's heartbeat stopped")
+            return out
         for key in self.timers.pop_due(now):
             req = self.waiting.pop(key, None)
             if req is not None:  # lockstep wait for the host ran out
@@ -67,6 +74,8 @@ class EcuNode(NodeBase):
     def on_frame(self, msg, now: float):
         rx = self.rx.check(msg, expect_cycle=self._expect)
         if rx is None or not rx.ok:
+            return []
+        if self.heard(rx, now):
             return []
         s = rx.signals
         if rx.name == "EngineState":

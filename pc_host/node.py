@@ -11,7 +11,9 @@ pressure-feedback mode (Publ. 2 Sec. 3).
 A buffer that does not complete within ``buffer_timeout_s`` of its first
 segment is dropped and counted, never estimated; the host then answers with
 status ``incomplete_buffer`` and an unchanged correction, so the ECU and a
-lockstep plant are not left waiting.
+lockstep plant are not left waiting. A silent ECU is counted (the host goes on
+answering: the plant's cycles without a spark are misfires); a plant whose
+heartbeat has stopped (:mod:`dbc.peers`) ends the host.
 """
 
 from __future__ import annotations
@@ -82,7 +84,7 @@ class HostNode(NodeBase):
     def __init__(self, config: HostConfig, classic: bool = False, clock=time.perf_counter,
                  pace: str = "realtime"):
         config.validate()
-        super().__init__(classic, config.heartbeat_period_s)
+        super().__init__(classic, config.heartbeat_period_s, pace=pace)
         self.cfg = config
         # In lockstep the segments of a buffer always come, only perhaps slowly
         # on a loaded machine: give up on them only after a dead-peer delay.
@@ -125,6 +127,9 @@ class HostNode(NodeBase):
 
     def on_timer(self, now: float):
         out = self.heartbeat_due(now)
+        if "Plant" in self.peers_gone(now):
+            self.stop("the plant's heartbeat stopped")
+            return out
         for key in self.timers.pop_due(now):
             cyc = self.cycles.get(key)
             if cyc is not None and not cyc.answered:
@@ -149,6 +154,8 @@ class HostNode(NodeBase):
             return self._maybe_answer(cyc, t_rx)
         rx = self.rx.check(msg)
         if rx is None or not rx.ok:
+            return []
+        if self.heard(rx, now):
             return []
         s = rx.signals
         if rx.name == "EcuSpark":

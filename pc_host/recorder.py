@@ -9,6 +9,9 @@
   frames did not all arrive is kept with the missing fields empty and counted
   in ``incomplete_rows``; files are written under a temporary name and renamed,
   so a crash never leaves a half table under the real name.
+
+It stops after the plant's last frames (a drain after its ``stopping``
+heartbeat), or once the plant's heartbeat has stopped (:mod:`dbc.peers`).
 """
 
 from __future__ import annotations
@@ -48,9 +51,9 @@ class RecorderNode(NodeBase):
     dbc_node = "Recorder"
 
     def __init__(self, out_dir: str | Path | None, classic: bool = False, channel: str = "can0",
-                 heartbeat_period_s: float = 0.1, drain_s: float = 0.2):
+                 heartbeat_period_s: float = 0.1, drain_s: float = 0.2, pace: str = "lockstep"):
         # it decodes both bus variants: a log may mix FD and classic frames
-        super().__init__(classic, heartbeat_period_s, rx_classic=None)
+        super().__init__(classic, heartbeat_period_s, rx_classic=None, pace=pace)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.rows: dict[tuple[int, int], dict] = {}
         self.commands: list[tuple[int, dict]] = []  # (from_cycle, TestCellCommand signals)
@@ -71,6 +74,9 @@ class RecorderNode(NodeBase):
         return [self.start_heartbeat(now)]
 
     def on_timer(self, now: float):
+        if "Plant" in self.peers_gone(now):
+            self.stop("the plant's heartbeat stopped")
+            return []
         if self.timers.pop_due(now):  # the drain after the plant stopped is over
             self._stopped = True
             return []
@@ -85,6 +91,7 @@ class RecorderNode(NodeBase):
         rx = self.rx.check(msg)
         if rx is None or not rx.ok:
             return []
+        self.heard(rx, now)
         s = rx.signals
         name = rx.name
         if name == "HeartbeatPlant" and s["NodeState"] == "stopping" and "drain" not in self.timers:

@@ -12,6 +12,9 @@ takes effect from (``TestCellSchedule``). A lockstep plant holds that cycle unti
 the change has arrived: nothing else in lockstep waits for the test cell, and a
 test cell stalled for more than ``lead_cycles`` (a loaded machine) would otherwise
 land the change a cycle late and the run would not repeat.
+
+A plant whose heartbeat has stopped (:mod:`dbc.peers`) ends the test cell; the
+other nodes keep the last commands it sent.
 """
 
 from __future__ import annotations
@@ -91,8 +94,9 @@ class TestCellNode(NodeBase):
     dbc_node = "TestCell"
 
     def __init__(self, initial: CellState, timeline: list[Step], classic: bool = False,
-                 lead_cycles: int = 2, period_s: float = 0.1, heartbeat_period_s: float = 0.1):
-        super().__init__(classic, heartbeat_period_s)
+                 lead_cycles: int = 2, period_s: float = 0.1, heartbeat_period_s: float = 0.1,
+                 pace: str = "lockstep"):
+        super().__init__(classic, heartbeat_period_s, pace=pace)
         self.state = initial
         self.timeline = sorted(timeline, key=lambda s: s.cycle)
         self.lead = lead_cycles
@@ -116,6 +120,9 @@ class TestCellNode(NodeBase):
 
     def on_timer(self, now: float):
         out = []
+        if "Plant" in self.peers_gone(now):
+            self.stop("the plant's heartbeat stopped")
+            return out
         if self.timers.pop_due(now):  # the periodic repeat of the present state
             self.timers.set("repeat", now + self.period_s)
             out += [*self._frames(), self._schedule()]
@@ -123,7 +130,7 @@ class TestCellNode(NodeBase):
 
     def on_frame(self, msg, now: float):
         rx = self.rx.check(msg)
-        if rx is None or not rx.ok or rx.name != "EngineState":
+        if rx is None or not rx.ok or self.heard(rx, now) or rx.name != "EngineState":
             return []
         # frames carry the cycle modulo 2**16; the timeline counts on past that
         cycle = extend_cycle(int(rx.signals["Cycle"]), self.engine_cycle, self._cycle_bits)

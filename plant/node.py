@@ -117,7 +117,7 @@ class PlantNode(NodeBase):
         config.validate()
         if pace not in ("lockstep", "realtime"):
             raise ValueError(f"unknown pace {pace!r} (lockstep, realtime)")
-        super().__init__(classic, config.heartbeat_period_s)
+        super().__init__(classic, config.heartbeat_period_s, pace=pace)
         self.cfg = config
         self.pace = pace
         # frames carry the cycle modulo their field; matched once per frame
@@ -240,6 +240,7 @@ class PlantNode(NodeBase):
 
     def on_timer(self, now: float):
         out = self.heartbeat_due(now, "init" if self.waiting_for else "running")
+        self.peers_gone(now)  # counted (summary "peers"): the cycles show what a lost node costs
         for kind, index in self.timers.pop_due(now):
             if kind == "peers":  # some peer never came: run without it, say so
                 self.peers_missing = sorted(self.waiting_for)
@@ -275,6 +276,7 @@ class PlantNode(NodeBase):
         rx = self.rx.check(msg)
         if rx is None or not rx.ok:
             return []
+        self.heard(rx, now)
         s = rx.signals
         if self.waiting_for:
             if rx.name in self.waiting_for:
