@@ -467,8 +467,10 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     if gateway is not None and gateway.error is not None:
         errors["gateway"] = repr(gateway.error)
     nodes["recorder"].write()
+    recording = account_recordings(out_dir, [out_dir], plant.published, plant.cfg.cylinders)
     summary = summarise(sc, {r: runners[r].summary() for r in ROLES}, wall, errors,
-                        complete=plant.finished and not errors)
+                        complete=plant.finished and not errors and recording["complete"])
+    summary["recording"] = recording
     if counts is not None:
         summary["gateway"] = counts
     summary["threads_cpu"] = cpu  # the CPU the node threads were pinned to, or None
@@ -703,7 +705,8 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
             failure = "interrupted"
         finally:
             _stop_all(procs)
-    bar.close(max(done, _progress_from_file(out_dir)))
+    done = max(done, _progress_from_file(out_dir))
+    bar.close(done)
     wall = time.monotonic() - t0
     summaries, errors = {}, {}
     for role in ROLES:
@@ -723,8 +726,13 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     (out_dir / "plant.progress").unlink(missing_ok=True)
     if failure is not None:
         errors["launcher"] = failure
-    complete = not errors and summaries.get("plant", {}).get("finished", False)
+    recording = account_recordings(out_dir, [out_dir],
+                                   summaries.get("plant", {}).get("cylinder_cycles", done),
+                                   sc.sections["plant"].cylinders)
+    complete = (not errors and summaries.get("plant", {}).get("finished", False)
+                and recording["complete"])
     summary = summarise(sc, summaries, wall, errors, complete)
+    summary["recording"] = recording
     summary["bus"] = {"interface": cfg["interface"], "channel": cfg.get("channel"),
                       "fd": cfg.get("fd"), "spawn": spawn}
     return summary
@@ -754,6 +762,38 @@ def _progress_from_file(out_dir: Path) -> int:
 
 
 # ------------------------------------------------------------------ results
+def account_recordings(out_dir: Path, folders: list[Path], published: int,
+                       cylinders: int) -> dict:
+    """``DIR/cycles.csv`` with a row for every cylinder-cycle the plant ran, and what
+    the recordings lack (summary.json's ``recording``).
+
+    ``folders``: where each recorder wrote, in order (``DIR`` first, then each
+    restarted one's ``DIR/recorder.<n>``). A killed recorder's log is salvaged up to
+    its last whole line and its table rebuilt from it (:mod:`pc_host.recording`);
+    the tables are merged with an empty row for each of the plant's first
+    ``published`` cylinder-cycles that no recorder heard."""
+    from pc_host import recording
+    from plant.params import SAAB_23
+
+    segments, tables, rewrite = [], [], len(folders) > 1
+    for folder in folders:
+        salvaged = recording.salvage_log(folder)
+        rows, source = recording.segment_table(folder)
+        rewrite = rewrite or source != recording.TABLE
+        tables.append(rows)
+        cycles = [int(r["cycle"]) for r in rows]
+        segments.append({"out": os.path.relpath(folder, out_dir),
+                         "log": (folder / recording.LOG).exists(), "log_salvaged": salvaged,
+                         "table_from": source or None, "rows": len(rows),
+                         "cycles": [min(cycles), max(cycles)] if cycles else None})
+    order = SAAB_23.firing_order[:cylinders]
+    expected = [(i // cylinders, order[i % cylinders]) for i in range(published)]
+    rows = recording.merge_tables(tables, expected)
+    if out_dir.is_dir() and (rewrite or len(rows) != len(tables[0])):
+        recording.write_table(out_dir / recording.TABLE, rows)
+    return {**recording.shortfall(rows), "segments": segments}
+
+
 def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool) -> dict:
     plant = summaries.get("plant", {})
     ecu = summaries.get("ecu", {})
@@ -888,10 +928,27 @@ def cmd_run(args: argparse.Namespace):
                   f"wait(s) for it timed out ({waits['step_holds']} in all): a change landed "
                   f"after its cycle", file=sys.stderr)
     if not summary["complete"]:
-        why = "; ".join(f"{k}: {v}" for k, v in summary["errors"].items())
+        why = "; ".join([f"{k}: {v}" for k, v in summary["errors"].items()]
+                        + ([lacking] if (lacking := _lacking(summary)) else []))
         raise UsageError(f"run incomplete ({why or 'the plant did not finish'}); "
                          f"partial results in {out_dir}")
     return summary
+
+
+def _lacking(summary: dict) -> str:
+    """What cycles.csv lacks, in a few words (empty: nothing)."""
+    rec = summary.get("recording") or {}
+    if not rec.get("rows_incomplete"):
+        return ""
+    parts = []
+    if rec["rows_missing"]:
+        gaps = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in rec["gaps"][:3])
+        more = ", ..." if len(rec["gaps"]) > 3 else ""
+        parts.append(f"{rec['rows_missing']} not recorded (cycles {gaps}{more})")
+    parts += [f"{n} without {m}" for m, n in rec["rows_lacking"].items()
+              if n and n != rec["rows_missing"]]
+    return (f"{rec['rows_incomplete']} of {rec['cylinder_cycles']} cylinder-cycles lack data: "
+            + ", ".join(parts))
 
 
 def _ms(x) -> str:
