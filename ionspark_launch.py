@@ -25,7 +25,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 
@@ -650,6 +650,145 @@ def _exit_text(code: int | None) -> str:
     return f"exit {code}"
 
 
+#: Nodes ``--restart`` may start again (a new plant would be a new experiment).
+RESTARTABLE = ("ecu", "host", "testcell", "recorder")
+#: How often ``--restart`` starts one node again before it lets it stay down.
+MAX_RESTARTS = 5
+#: After the plant died (``--keep-going``): what the others get beyond their dead-peer
+#: time (dbc.peers) to notice it and write their files, before they are stopped.
+END_GRACE_S = 15.0
+
+
+@dataclass(frozen=True)
+class Policy:
+    """What the launcher does when a node dies while the plant runs (processes only).
+
+    Default: stop every node (the run is incomplete). ``keep_going``: the others go on
+    without it (the ECU's watchdog falls back, the plant misfires without sparks, the
+    nodes keep the test cell's last commands); when the plant itself dies, the others
+    end by themselves once its heartbeat has been silent for their dead-peer time.
+    ``restart``: those nodes are started again ``restart_delay_s`` after they died,
+    each at most :data:`MAX_RESTARTS` times; a restarted node writes into its own
+    folder ``DIR/<node>.<n>/``."""
+
+    keep_going: bool = False
+    restart: frozenset[str] = frozenset()
+    restart_delay_s: float = 1.0
+
+
+def restart_roles(text: str) -> frozenset[str]:
+    """``--restart``'s comma-separated node names (argparse type)."""
+    names = {n.strip() for n in text.split(",") if n.strip()}
+    names = {"recorder" if n == "record" else n for n in names}
+    unknown = sorted(names - set(RESTARTABLE))
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"{', '.join(unknown) or text!r}: the nodes that can be restarted are "
+            f"{', '.join(RESTARTABLE)} (a new plant would be a new experiment)")
+    return frozenset(names)
+
+
+def policy_of(args: argparse.Namespace) -> Policy:
+    restart = getattr(args, "restart", None) or frozenset()
+    return Policy(keep_going=bool(getattr(args, "keep_going", False) or restart),
+                  restart=frozenset(restart),
+                  restart_delay_s=getattr(args, "restart_delay", None) or 1.0)
+
+
+@dataclass
+class _Instance:
+    """One start of one node."""
+
+    role: str
+    n: int  # 0 the first start, then 1, 2, ... for each restart
+    out_dir: Path
+    proc: object
+    started_s: float
+    ended_s: float | None = None
+    code: int | None = None
+    stopped: bool = False  # stopped by the launcher (SIGTERM at the end of the run)
+
+    def summary(self) -> dict | None:
+        try:
+            return json.loads((self.out_dir / f"{self.role}.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def report(self, top: Path) -> dict:
+        s = self.summary()
+        return {"out": os.path.relpath(self.out_dir, top), "pid": self.proc.pid,
+                "started_s": round(self.started_s, 3),
+                "ended_s": None if self.ended_s is None else round(self.ended_s, 3),
+                "exit": _exit_text(self.code), "stopped_by_launcher": self.stopped,
+                "summary": s is not None,
+                "finished": bool(s and s.get("finished")),
+                "stop_reason": (s or {}).get("stop_reason")}
+
+
+class _Nodes:
+    """The node processes of one run, each role's starts in order."""
+
+    def __init__(self, args, out_dir: Path, spawn: str, t0: float):
+        self.args, self.out_dir, self.spawn, self.t0 = args, out_dir, spawn, t0
+        self.starts: dict[str, list[_Instance]] = {r: [] for r in ROLES}
+
+    def start(self, role: str) -> _Instance:
+        n = len(self.starts[role])
+        where = self.out_dir if n == 0 else self.out_dir / f"{role}.{n}"
+        where.mkdir(parents=True, exist_ok=True)
+        proc = start_node(role, self.args, where, self.spawn)
+        inst = _Instance(role, n, where, proc, time.monotonic() - self.t0)
+        self.starts[role].append(inst)
+        _write_pid(self.out_dir / f"{role}.pid", proc.pid)
+        return inst
+
+    def current(self, role: str) -> _Instance:
+        return self.starts[role][-1]
+
+    def ended(self, inst: _Instance, now: float) -> None:
+        inst.code = inst.proc.returncode
+        inst.ended_s = now - self.t0
+        (self.out_dir / f"{inst.role}.pid").unlink(missing_ok=True)
+
+    def running(self) -> list[_Instance]:
+        return [self.current(r) for r in ROLES
+                if self.starts[r] and self.current(r).proc.poll() is None]
+
+    def stop_all(self) -> None:
+        running = self.running()
+        for inst in running:
+            inst.stopped = True
+        _stop_all({i.role: i.proc for i in running})
+        now = time.monotonic()
+        for r in ROLES:
+            for inst in self.starts[r]:
+                if inst.code is None and inst.proc.poll() is not None:
+                    self.ended(inst, now)
+
+
+def _write_pid(path: Path, pid: int) -> None:
+    tmp = path.with_name(path.name + ".partial")
+    with contextlib.suppress(OSError):
+        tmp.write_text(f"{pid}\n")
+        tmp.replace(path)
+
+
+def _clean_outputs(out_dir: Path) -> None:
+    """Nothing of an earlier run in ``out_dir`` is merged into this one."""
+    import re
+    import shutil
+
+    for role in ROLES:
+        for name in (*NODE_FILES, "{}.pid"):
+            (out_dir / name.format(role)).unlink(missing_ok=True)
+    (out_dir / "plant.progress").unlink(missing_ok=True)
+    (out_dir / "can.log.partial").unlink(missing_ok=True)
+    pattern = re.compile(rf"({'|'.join(RESTARTABLE)})\.\d+")
+    for d in out_dir.iterdir():
+        if d.is_dir() and pattern.fullmatch(d.name):
+            shutil.rmtree(d)
+
+
 def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
                   configs: dict | None = None) -> dict:
     """Every node its own OS process on a real interface (vcan0, can0, an adapter).
@@ -659,83 +798,144 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     test cell are stopped with SIGTERM, and each node writes ``<node>.json``,
     merged here into one summary. A node that dies, a timeout or a SIGTERM /
     Ctrl-C to the launcher stops all of them, and whatever they wrote is still
-    merged (the summary then says ``complete: false`` and why).
+    merged (the summary then says ``complete: false`` and why). With
+    ``--keep-going`` / ``--restart`` (:class:`Policy`) a node's death does not stop
+    the others. While a node runs, its process id is in ``DIR/<node>.pid``.
     """
     cfg = bus_config(args)
     open_bus(args, cfg).shutdown()  # a bad interface: one line now, not five node logs
     spawn = getattr(args, "spawn", None) or default_spawn(cfg["interface"])
     if spawn not in ("fork", "exec"):
         raise UsageError(f"run_processes: --spawn {spawn} starts no processes")
-    for role in ROLES:
-        for name in NODE_FILES:
-            (out_dir / name.format(role)).unlink(missing_ok=True)  # nothing stale merged
-    (out_dir / "plant.progress").unlink(missing_ok=True)
+    policy = policy_of(args)
+    _clean_outputs(out_dir)
     if spawn == "fork":
         warm_up_nodes(sc, configs if configs is not None else load(args)[1], args.classic)
-    procs: dict = {}
     failure = None
     bar = Progress(sc.cycles * sc.sections["plant"].cylinders, progress)
     done = 0
     t0 = time.monotonic()
+    nodes = _Nodes(args, out_dir, spawn, t0)
+    restart_at: dict[str, float] = {}
+    plant_gone: float | None = None
+    from dbc import load_contract
+    from dbc.peers import dead_after_s, heartbeat_period_s
+
+    end_bound = dead_after_s(heartbeat_period_s(load_contract(args.classic), "Plant"),
+                             sc.pace) + END_GRACE_S
     with _Signals() as signals:
         try:
             for role in ROLES:
-                procs[role] = start_node(role, args, out_dir, spawn)
-            while failure is None and procs["plant"].poll() is None:
+                nodes.start(role)
+            while failure is None:
                 time.sleep(0.1)
+                now = time.monotonic()
                 done = max(done, _progress_from_file(out_dir))
                 bar.update(done)
-                for role in ("recorder", "testcell", "host", "ecu"):
-                    code = procs[role].poll()
-                    if code is not None and (code != 0 or role != "recorder"):
-                        failure = (f"{role} stopped before the plant finished "
-                                   f"({_exit_text(code)}){_log_tail(out_dir, role)}")
+                for role in ROLES:
+                    inst = nodes.current(role)
+                    if inst.code is not None or inst.proc.poll() is None:
+                        continue
+                    nodes.ended(inst, now)
+                    if role == "plant":
+                        plant_gone = now
+                    elif plant_gone is None:
+                        failure = _node_ended(inst, policy, restart_at, now)
+                        if failure:
+                            break
+                if failure is not None:
+                    break
+                for role, at in list(restart_at.items()):
+                    if plant_gone is None and now >= at:
+                        del restart_at[role]
+                        nodes.start(role)
+                if plant_gone is not None:
+                    plant = nodes.current("plant")
+                    if plant.code == 0:
+                        break
+                    if not policy.keep_going:
+                        failure = f"plant {_exit_text(plant.code)}{_log_tail(out_dir, 'plant')}"
+                        break
+                    # the others end by themselves once the plant's heartbeat is silent
+                    if not nodes.running() or now - plant_gone > end_bound:
                         break
                 if signals.received is not None:
                     failure = f"stopped by {signal.Signals(signals.received).name}"
-                elif time.monotonic() - t0 > timeout_s:
+                elif now - t0 > timeout_s:
                     failure = f"run did not finish within {timeout_s:g} s"
-            code = procs["plant"].poll()
-            if failure is None and code != 0:
-                failure = f"plant {_exit_text(code)}{_log_tail(out_dir, 'plant')}"
-            if failure is None:
+            if failure is None and nodes.current("plant").code == 0:
                 with contextlib.suppress(subprocess.TimeoutExpired):
-                    procs["recorder"].wait(timeout=30.0)  # it stops by itself after the plant
+                    nodes.current("recorder").proc.wait(timeout=30.0)  # it stops by itself
         except KeyboardInterrupt:
             failure = "interrupted"
         finally:
-            _stop_all(procs)
+            nodes.stop_all()
     done = max(done, _progress_from_file(out_dir))
     bar.close(done)
     wall = time.monotonic() - t0
     summaries, errors = {}, {}
     for role in ROLES:
-        path = out_dir / f"{role}.json"
-        try:
-            summaries[role] = json.loads(path.read_text())
-        except (OSError, ValueError):
-            code = procs[role].returncode if role in procs else None
-            errors[role] = f"no summary ({_exit_text(code)}){_log_tail(out_dir, role)}"
-        else:
+        starts = nodes.starts[role]
+        found = [(i, s) for i in starts if (s := i.summary()) is not None]
+        if found:
+            summaries[role] = found[-1][1]
             if summaries[role].get("error"):
                 errors[role] = summaries[role]["error"]
-        log = out_dir / f"{role}.stderr"
-        with contextlib.suppress(OSError):
-            if log.stat().st_size == 0:
-                log.unlink()
+        elif starts and not (policy.keep_going and role != "plant" and _died(starts[-1])):
+            last = starts[-1]
+            errors[role] = (f"no summary ({_exit_text(last.code)})"
+                            f"{_log_tail(last.out_dir, role)}")
+        for inst in starts:
+            log = inst.out_dir / f"{role}.stderr"
+            with contextlib.suppress(OSError):
+                if log.stat().st_size == 0:
+                    log.unlink()
     (out_dir / "plant.progress").unlink(missing_ok=True)
     if failure is not None:
         errors["launcher"] = failure
-    recording = account_recordings(out_dir, [out_dir],
-                                   summaries.get("plant", {}).get("cylinder_cycles", done),
-                                   sc.sections["plant"].cylinders)
+    recording = account_recordings(
+        out_dir, [i.out_dir for i in nodes.starts["recorder"]] or [out_dir],
+        summaries.get("plant", {}).get("cylinder_cycles", done),
+        sc.sections["plant"].cylinders)
     complete = (not errors and summaries.get("plant", {}).get("finished", False)
                 and recording["complete"])
     summary = summarise(sc, summaries, wall, errors, complete)
     summary["recording"] = recording
     summary["bus"] = {"interface": cfg["interface"], "channel": cfg.get("channel"),
                       "fd": cfg.get("fd"), "spawn": spawn}
+    summary["supervision"] = {
+        "keep_going": policy.keep_going, "restart": sorted(policy.restart),
+        "restart_delay_s": policy.restart_delay_s,
+        "deaths": [{"node": i.role, "at_s": round(i.ended_s, 3), "exit": _exit_text(i.code)}
+                   for r in ROLES for i in nodes.starts[r] if _died(i) and not i.stopped],
+        "restarts": {r: len(nodes.starts[r]) - 1 for r in ROLES if len(nodes.starts[r]) > 1},
+        "nodes": {r: [i.report(out_dir) for i in nodes.starts[r]] for r in ROLES},
+    }
     return summary
+
+
+def _died(inst: _Instance) -> bool:
+    """Ended by a signal, an error exit, or without saying it finished (a SIGTERM)."""
+    if inst.code is None:
+        return False
+    s = inst.summary()
+    return inst.code != 0 or not (s and s.get("finished"))
+
+
+def _node_ended(inst: _Instance, policy: Policy, restart_at: dict, now: float) -> str | None:
+    """A node other than the plant ended while the plant runs: why that stops the run
+    (None: it does not; with ``--restart``, it is started again later)."""
+    s = inst.summary()
+    by_itself = inst.code == 0 and (inst.role == "recorder" or bool(s and s.get("finished")))
+    if not policy.keep_going:
+        if by_itself:
+            return None
+        return (f"{inst.role} stopped before the plant finished "
+                f"({_exit_text(inst.code)}){_log_tail(inst.out_dir, inst.role)}")
+    if (inst.role in policy.restart and not (s and s.get("finished"))
+            and inst.n < MAX_RESTARTS):
+        restart_at[inst.role] = now + policy.restart_delay_s
+    return None
 
 
 def _stop_all(procs: dict, grace_s: float = 20.0) -> None:
@@ -902,6 +1102,10 @@ def cmd_run(args: argparse.Namespace):
         print(f"ionspark run: {sc.name} ({sc.pace}, {sc.cycles} cycles x "
               f"{configs['plant'].cylinders} cylinder(s)) on {where} -> {out_dir}",
               file=sys.stderr)
+    if spawn == "threads" and (args.keep_going or args.restart):
+        raise UsageError("--keep-going and --restart supervise node processes; here the nodes "
+                         "run as threads of one process (use --interface socketcan ... with "
+                         "--spawn fork or exec)")
     if virtual:
         summary = run_threads(sc, configs, args.classic, out_dir, not args.quiet, timeout)
     elif spawn == "threads":
@@ -1093,6 +1297,18 @@ def register(sub) -> None:
                         "<node> ...` command), or threads (in this process, sharing one "
                         "connection: the default on adapters that one process at a time can "
                         "open, e.g. slcan, gs_usb, pcan)")
+    g = p.add_argument_group("supervision (nodes as processes only)")
+    g.add_argument("--keep-going", action="store_true",
+                   help="a node that dies does not stop the run: the others go on without it "
+                        "(the ECU falls back to its base map, the plant misfires without "
+                        "sparks, the nodes keep the test cell's last commands); if the plant "
+                        "dies, the others end by themselves once its heartbeat is silent")
+    g.add_argument("--restart", type=restart_roles, metavar="NODES",
+                   help="comma-separated nodes to start again when they die while the plant "
+                        f"runs ({', '.join(RESTARTABLE)}); implies --keep-going. A restarted "
+                        "node writes into DIR/<node>.<n>/")
+    g.add_argument("--restart-delay", type=positive_float, default=1.0, metavar="S",
+                   help="seconds between a node's death and its restart (default 1)")
     p.set_defaults(handler=cmd_run)
     for role, text in (("plant", "the engine + DAQ node"), ("ecu", "the ECU emulator node"),
                        ("host", "the PC host node (estimator + controller)"),
