@@ -781,8 +781,8 @@ def _clean_outputs(out_dir: Path) -> None:
     for role in ROLES:
         for name in (*NODE_FILES, "{}.pid"):
             (out_dir / name.format(role)).unlink(missing_ok=True)
-    (out_dir / "plant.progress").unlink(missing_ok=True)
-    (out_dir / "can.log.partial").unlink(missing_ok=True)
+    for name in ("plant.progress", "plant.progress.partial", "can.log.partial"):
+        (out_dir / name).unlink(missing_ok=True)
     pattern = re.compile(rf"({'|'.join(RESTARTABLE)})\.\d+")
     for d in out_dir.iterdir():
         if d.is_dir() and pattern.fullmatch(d.name):
@@ -890,7 +890,8 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
             with contextlib.suppress(OSError):
                 if log.stat().st_size == 0:
                     log.unlink()
-    (out_dir / "plant.progress").unlink(missing_ok=True)
+    for name in ("plant.progress", "plant.progress.partial"):  # a killed plant leaves them
+        (out_dir / name).unlink(missing_ok=True)
     if failure is not None:
         errors["launcher"] = failure
     recording = account_recordings(
@@ -1184,9 +1185,11 @@ def cmd_node(args: argparse.Namespace):
     except BaseException:
         bus.shutdown()
         raise
+    reporter = None
     if out_dir and node.name == "plant":
-        threading.Thread(target=_report_progress, args=(node, out_dir, stop),
-                         daemon=True).start()
+        reporter = threading.Thread(target=_report_progress, args=(node, out_dir, stop),
+                                    daemon=True)
+        reporter.start()
     error = None
     try:
         if not stop.is_set():
@@ -1196,6 +1199,8 @@ def cmd_node(args: argparse.Namespace):
     finally:
         stop.set()
         bus.shutdown()
+        if reporter is not None:
+            reporter.join(2.0)  # its last count written, no plant.progress.partial left
     summary = runner.summary()
     summary["finished"] = bool(node.finished)
     if error is not None:
