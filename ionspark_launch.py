@@ -901,6 +901,8 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     complete = (not errors and summaries.get("plant", {}).get("finished", False)
                 and recording["complete"])
     summary = summarise(sc, summaries, wall, errors, complete)
+    if "plant" not in summaries:  # it died: the cycles its progress and the recorders show
+        summary["cycles"] = recording["cylinder_cycles"]
     summary["recording"] = recording
     summary["bus"] = {"interface": cfg["interface"], "channel": cfg.get("channel"),
                       "fd": cfg.get("fd"), "spawn": spawn}
