@@ -22,6 +22,7 @@ from can.interfaces.virtual import VirtualBus, channels_lock
 from dbc.buffers import extend_from_cycle
 from dbc.e2e import Checker, Encoder
 from dbc.faults import FaultCounters
+from dbc.peers import PeerWatch
 from dbc.plausibility import CycleWindow
 
 Clock = Callable[[], float]
@@ -152,6 +153,12 @@ class NodeRunner:
                    send_errors=self.send_errors, kernel_drops=drops,
                    rcvbuf_bytes=getattr(self.bus, "rcvbuf_bytes", None),
                    controller_overruns=self.controller_overruns)
+        peers = getattr(self.node, "peers", None)
+        if peers is not None:  # who it heard, and who went silent (dbc.peers)
+            out["peers"] = peers.summary()
+        reason = getattr(self.node, "stop_reason", None)
+        if reason is not None:
+            out["stop_reason"] = reason
         return out
 
 
@@ -231,6 +238,11 @@ class NodeBase:
     and implements ``on_frame``/``on_timer``/``summary``. ``cylinders`` are the
     run's (None: any): the checker rejects frames about others, and frames whose
     cycle is far from the engine's present one (:mod:`dbc.plausibility`).
+
+    Its peers' heartbeats are watched (:class:`dbc.peers.PeerWatch`, against the
+    ``pace`` of the run): the node passes every frame it accepted to :meth:`heard`
+    and asks :meth:`peers_gone` in ``on_timer``, then decides what a silent peer
+    means for it.
     """
 
     name = ""
@@ -240,7 +252,7 @@ class NodeBase:
     drain_on_stop = False
 
     def __init__(self, classic: bool | None = False, heartbeat_period_s: float = 0.1,
-                 rx_classic: bool | None | str = "same",
+                 rx_classic: bool | None | str = "same", pace: str = "lockstep",
                  cylinders: Iterable[int] | None = None) -> None:
         self.classic = classic
         self.faults = FaultCounters()
@@ -252,14 +264,27 @@ class NodeBase:
         self.timers = Timers()
         self.heartbeat_period_s = heartbeat_period_s
         self.heartbeat: Heartbeat | None = None
+        self.peers = PeerWatch(self.rx.contract, self.dbc_node, pace)
+        self.stop_reason: str | None = None
         self._stopped = False
 
     @property
     def finished(self) -> bool:
         return self._stopped
 
-    def stop(self) -> None:
+    def stop(self, reason: str | None = None) -> None:
         self._stopped = True
+        self.stop_reason = reason
+
+    def heard(self, rx, now: float) -> bool:
+        """An accepted frame (a :class:`dbc.e2e.Rx`), for the peer watch: True if it
+        was a peer's heartbeat."""
+        return self.peers.heard(rx.name, rx.signals, now)
+
+    def peers_gone(self, now: float) -> list[str]:
+        """The peers (DBC node names) silent for the pace's dead-peer time since the
+        last call, each reported once (see :mod:`dbc.peers`)."""
+        return self.peers.check(now)
 
     def next_timer(self) -> float | None:
         times = [t for t in (self.timers.next_time(),

@@ -77,7 +77,7 @@ def receive_buffer_bytes(rpm: float, stall_s: float = STALL_S,
     """The receive buffer (``SO_RCVBUF`` as the kernel reports it) that holds
     ``stall_s`` of the busiest schedule at ``rpm`` (:func:`burst_frames_per_s`),
     at ``truesize`` bytes per frame. At the plant model's 7000 rpm top speed: 8
-    cylinders, 32,748 frames/s, 0.5 s -> 16,374 frames -> 12,575,232 bytes."""
+    cylinders, 33,681 frames/s, 0.5 s -> 16,841 frames -> 12,933,888 bytes."""
     return math.ceil(burst_frames_per_s(rpm) * stall_s) * truesize
 
 

@@ -71,11 +71,11 @@ def test_recvmsg_control_messages_give_the_timestamp_and_the_drop_count():
 
 
 def test_a_short_receive_buffer_is_one_line_saying_how_to_raise_it():
-    short = SimpleNamespace(channel="vcan0", rcvbuf_wanted=12_575_232, rcvbuf_bytes=425_984,
+    short = SimpleNamespace(channel="vcan0", rcvbuf_wanted=12_933_888, rcvbuf_bytes=425_984,
                             rmem_max_needed=6_287_616)
     line = ionspark_launch.rcvbuf_warning(short)
     assert "\n" not in line and "vcan0" in line and "425984 bytes (555 frames)" in line
-    assert "sudo sysctl -w net.core.rmem_max=6287616" in line
+    assert "sudo sysctl -w net.core.rmem_max=6466944" in line
     assert ionspark_launch.rcvbuf_warning(
         SimpleNamespace(channel="vcan0", rcvbuf_wanted=100, rcvbuf_bytes=100)) is None
     assert ionspark_launch.rcvbuf_warning(can.Bus(interface="virtual")) is None
@@ -212,7 +212,7 @@ SC = SimpleNamespace(name="t", pace="lockstep", cycles=24)
 
 
 def _nodes(**changes) -> dict:
-    nodes = {r: {"node": r, "faults": {}, "kernel_drops": 0, "rcvbuf_bytes": 12_575_232,
+    nodes = {r: {"node": r, "faults": {}, "kernel_drops": 0, "rcvbuf_bytes": 12_933_888,
                  "controller_overruns": 0} for r in ionspark_launch.ROLES}
     nodes["plant"]["cylinder_cycles"] = 24
     nodes["recorder"].update(rows=24, incomplete_rows=0)
@@ -239,13 +239,13 @@ def test_kernel_drops_make_a_run_incomplete_and_say_where():
     assert not s["complete"] and s["kernel_drops"] == 70
     rec = s["incomplete"]["recorder"]
     assert rec.startswith("recorder lost 68 frames in the kernel's receive queue (receive "
-                          "buffer 12575232 bytes, 16374 frames")
+                          "buffer 12933888 bytes, 16841 frames")
     assert "cycles.csv has 5 incomplete rows" in rec
     assert s["incomplete"]["host"].startswith("host lost 2 frames")
     small = ionspark_launch.summarise(SC, _nodes(ecu__kernel_drops=1, ecu__rcvbuf_bytes=425_984),
                                       1.0, {}, True)
-    assert "425984 bytes of the 12575232 wanted" in small["incomplete"]["ecu"]
-    assert "net.core.rmem_max=6287616" in small["incomplete"]["ecu"]
+    assert "425984 bytes of the 12933888 wanted" in small["incomplete"]["ecu"]
+    assert "net.core.rmem_max=6466944" in small["incomplete"]["ecu"]
 
 
 def test_missing_rows_overruns_and_the_gateways_drops_make_a_run_incomplete():
@@ -259,7 +259,7 @@ def test_missing_rows_overruns_and_the_gateways_drops_make_a_run_incomplete():
     for n in virtual.values():
         n.update(kernel_drops=None, rcvbuf_bytes=None)
     s = ionspark_launch.summarise(SC, virtual, 1.0, {}, True,
-                                  gateway={"kernel_drops": 3, "rcvbuf_bytes": 12_575_232})
+                                  gateway={"kernel_drops": 3, "rcvbuf_bytes": 12_933_888})
     assert not s["complete"] and s["kernel_drops"] == 3
     assert s["incomplete"]["gateway"].startswith("gateway lost 3 frames")
 
