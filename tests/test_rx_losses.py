@@ -72,7 +72,7 @@ def test_recvmsg_control_messages_give_the_timestamp_and_the_drop_count():
 
 def test_a_short_receive_buffer_is_one_line_saying_how_to_raise_it():
     short = SimpleNamespace(channel="vcan0", rcvbuf_wanted=12_933_888, rcvbuf_bytes=425_984,
-                            rmem_max_needed=6_287_616)
+                            rmem_max_needed=6_466_944)
     line = ionspark_launch.rcvbuf_warning(short)
     assert "\n" not in line and "vcan0" in line and "425984 bytes (555 frames)" in line
     assert "sudo sysctl -w net.core.rmem_max=6466944" in line
