@@ -97,8 +97,13 @@ class RecorderNode(NodeBase):
         self.heard(rx, now)
         s = rx.signals
         name = rx.name
-        if name == "HeartbeatPlant" and s["NodeState"] == "stopping" and "drain" not in self.timers:
-            self.timers.set("drain", now + self.drain_s)  # let the last answers arrive
+        if name == "HeartbeatPlant":
+            if s["NodeState"] == "stopping" and "drain" not in self.timers:
+                self.timers.set("drain", now + self.drain_s)  # let the last answers arrive
+            elif s["NodeState"] != "stopping":
+                # A plant still running: a "stopping" before it was a stray frame whose CRC
+                # matched (the drain is longer than a heartbeat period, so it comes in time).
+                self.timers.cancel("drain")
             return []
         if name == "TestCellCommand":
             command = (self.from_cycle(name, int(s["FromCycle"]),

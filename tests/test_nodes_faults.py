@@ -134,3 +134,27 @@ def test_host_drops_an_incomplete_buffer_and_answers_so():
     assert sig["EstimateStatus"] == "incomplete_buffer"
     assert sig["Correction"] == 0.0
     assert host.faults["incomplete_buffer"] == 1
+
+
+def test_a_stray_stopping_heartbeat_does_not_end_the_recording():
+    """The recorder drains and stops after the plant says "stopping"; a "stopping"
+    that the plant's next heartbeat contradicts (a stray frame whose CRC matched) is
+    forgotten, and the recorder goes on."""
+    rec = RecorderNode(None)
+    rec.start(0.0)
+    plant = Encoder()
+
+    def beat(state, now):
+        rec.on_frame(plant.encode("HeartbeatPlant", {"NodeState": state, "Uptime": now}), now)
+
+    beat("running", 0.0)
+    beat("running", 0.1)
+    beat("stopping", 0.15)  # stray
+    beat("running", 0.2)
+    for t in (0.3, 0.4, 0.5):
+        rec.on_timer(t)
+    assert not rec.finished
+    beat("stopping", 0.6)  # the plant's own
+    for t in (0.7, 0.8, 0.9):
+        rec.on_timer(t)
+    assert rec.finished
