@@ -65,6 +65,12 @@ class Node(Protocol):
     def summary(self) -> dict: ...
 
 
+#: Frames a node handles while one of its timers is due before it runs the timer
+#: anyway: a flood (a babbling node, random traffic on a bench bus) must not starve
+#: its heartbeat and its deadlines.
+FRAMES_BEFORE_TIMER = 32
+
+
 class NodeRunner:
     """Drives one node on one bus until it finishes or ``stop`` is set.
 
@@ -106,17 +112,22 @@ class NodeRunner:
         node, clock = self.node, self.clock
         try:
             self._send(node.start(clock()))
+            overdue = 0  # frames handled while a timer was due
             while not node.finished and not self.stop.is_set():
                 due = node.next_timer()
                 now = clock()
                 if due is not None and due <= now:
                     # Frames already waiting arrived before this node got to run:
                     # they go first, or a stalled process would turn a spark
-                    # command that came in time into a missed latch.
-                    msg = self.bus.recv(timeout=0.0)
+                    # command that came in time into a missed latch. But not for
+                    # ever: under a flood of frames the timers (a heartbeat, whose
+                    # silence the peers take for this node's death) still run.
+                    msg = None if overdue >= FRAMES_BEFORE_TIMER else self.bus.recv(timeout=0.0)
                     if msg is None:
+                        overdue = 0
                         self._send(node.on_timer(now))
                         continue
+                    overdue += 1
                 else:
                     timeout = self.idle_s if due is None else min(self.idle_s, due - now)
                     msg = self.bus.recv(timeout=max(timeout, 0.0))

@@ -101,3 +101,56 @@ def test_it_shares_a_channel_with_python_cans_own_virtual_bus(channel):
     finally:
         ours.shutdown()
         theirs.shutdown()
+
+
+def test_a_flood_of_frames_does_not_starve_a_nodes_timers():
+    """Frames waiting go before a due timer, but not for ever: with a frame always
+    waiting, the node's heartbeat still goes out (its peers would take its silence
+    for its death)."""
+    import threading
+    import time
+
+    import can
+
+    from dbc.runtime import FRAMES_BEFORE_TIMER, NodeRunner
+
+    class Node:
+        name, finished = "flooded", False
+
+        def __init__(self):
+            self.timers, self.frames, self.next = 0, 0, 0.0
+
+        def start(self, now):
+            self.next = now
+            return []
+
+        def on_frame(self, msg, now):
+            self.frames += 1
+            time.sleep(0.001)  # a node slower than the flood
+            return []
+
+        def on_timer(self, now):
+            self.timers += 1
+            self.next = now + 0.01
+            if self.timers >= 5:
+                self.finished = True
+            return []
+
+        def next_timer(self):
+            return self.next
+
+        def summary(self):
+            return {}
+
+    node = Node()
+    with can.Bus(interface="virtual", channel="flood-test") as rx, \
+            can.Bus(interface="virtual", channel="flood-test") as tx:
+        for _ in range(20 * FRAMES_BEFORE_TIMER):  # far more than the node can keep up with
+            tx.send(can.Message(arbitration_id=0x001, data=b"\\0" * 8, is_extended_id=False))
+        runner = NodeRunner(node, rx)
+        t = threading.Thread(target=runner.run)
+        t.start()
+        t.join(10.0)
+    assert node.finished and node.timers == 5
+    # the timers did not wait for the queue to empty (without the bound, all 640 first)
+    assert node.frames <= 5 * (FRAMES_BEFORE_TIMER + 15) < 20 * FRAMES_BEFORE_TIMER
