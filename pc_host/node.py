@@ -26,6 +26,8 @@ from dbc import BufferAssembler, extend_cycle
 from dbc.runtime import NodeBase, acceptance_filters
 from pc_host.controller import CONTROLLERS, ControlInput, get_controller
 from pc_host.estimators import get_estimator
+from pc_host.stats import DESCRIPTION as LATENCY_METHOD
+from pc_host.stats import LogHistogram, RunningMoments
 from pc_host.thermal_trim import ThermalWindows
 from pc_host.thermal_trim import load as load_trim_calibration
 from pc_host.truth import ppp_from_pressure
@@ -102,10 +104,12 @@ class HostNode(NodeBase):
         self.feedback = config.feedback
         self.pending_ref: list[tuple[int, float, str]] = []
         self.cycles: dict[tuple[int, int], _Cycle] = {}
-        self.latency_ms: list[float] = []
+        # bounded however long the run: a histogram of the latency (percentiles
+        # within one bin, max exact) and running sums of the validation error
+        self.latency_ms = LogHistogram()
         self.estimates = 0
         self.status_counts: dict[str, int] = {}
-        self.truth_error: list[float] = []  # ion estimate - pressure PPP, for validation
+        self.truth_error = RunningMoments()  # ion estimate - pressure PPP, for validation
         self.last_cycle: dict[int, int] = {}
         self._bits = self.rx.contract.cycle_signal(self.rx.contract.message("EcuSpark")).length
         self.perf = clock
@@ -172,17 +176,17 @@ class HostNode(NodeBase):
         return acceptance_filters(self.rx, [b.message.frame_id for b in self.asm.contract.buffers])
 
     def summary(self) -> dict:
-        lat = np.array(self.latency_ms) if self.latency_ms else np.array([math.nan])
-        err = np.array(self.truth_error) if self.truth_error else np.array([math.nan])
+        lat, err = self.latency_ms, self.truth_error
         return {
             "node": self.name,
             "estimates": self.estimates,
             "status": dict(self.status_counts),
-            "host_latency_ms_p50": float(np.percentile(lat, 50)),
-            "host_latency_ms_p99": float(np.percentile(lat, 99)),
-            "host_latency_ms_max": float(np.max(lat)),
-            "estimate_minus_pressure_ppp_mean_deg": float(np.mean(err)),
-            "estimate_minus_pressure_ppp_rms_deg": float(np.sqrt(np.mean(err**2))),
+            "host_latency_ms_p50": lat.percentile(50),
+            "host_latency_ms_p99": lat.percentile(99),
+            "host_latency_ms_max": lat.max if lat.n else math.nan,
+            "host_latency_method": LATENCY_METHOD,
+            "estimate_minus_pressure_ppp_mean_deg": err.mean,
+            "estimate_minus_pressure_ppp_rms_deg": err.rms,
             "faults": self.faults.as_dict(),
             **({"reference_trim": learnt} if (learnt := self.controller.summary()) else {}),
         }
@@ -246,7 +250,7 @@ class HostNode(NodeBase):
         after the answer was sent)."""
         ion_ppp = cyc.extra.pop("ion_ppp_deg", None) if cyc.pressure_pa is not None else None
         if ion_ppp is not None:
-            self.truth_error.append(ion_ppp - ppp_from_pressure(angles, cyc.pressure_pa))
+            self.truth_error.add(ion_ppp - ppp_from_pressure(angles, cyc.pressure_pa))
 
     def _apply_reference(self, cycle: int) -> None:
         keep = []
@@ -277,7 +281,7 @@ class HostNode(NodeBase):
             "Cylinder": cyc.cylinder, "Cycle": cyc.cycle, "Correction": correction,
             "PppEstimate": ppp if math.isfinite(ppp) else 0.0, "EstimateStatus": status,
             "FeedbackSource": self.feedback})
-        self.latency_ms.append((self.perf() - t_rx) * 1e3)
+        self.latency_ms.add((self.perf() - t_rx) * 1e3)
         return [msg, *self._reference_report(cyc)]
 
     def _reference_report_limits(self) -> dict[str, tuple[float, float]]:
