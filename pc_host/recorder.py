@@ -7,8 +7,16 @@
   (EngineState, EcuSpark, HostCorrection, HostReference, PlantTruth, PlantTruthBurn and the
   test-cell commands), the way a lab logger sees the experiment. A cycle whose
   frames did not all arrive is kept with the missing fields empty and counted
-  in ``incomplete_rows``; files are written under a temporary name and renamed,
-  so a crash never leaves a half table under the real name.
+  in ``incomplete_rows``.
+
+Memory does not grow with the run's length: a row stays open only while its
+cycle is within ``open_cycles`` of the engine's newest (the latest EngineState);
+then it can no longer change and is written, in (cycle, cylinder) order, to
+``cycles.csv.partial``. A frame that comes for a row already written (a peer
+stalled for ``open_cycles`` engine cycles) is still in can.log, and is counted
+in ``late_frames``; so is a test-cell change that would have changed written
+rows' reference. Both files are written under a temporary name and renamed when
+whole, so a crash never leaves a half table under the real name.
 """
 
 from __future__ import annotations
@@ -30,6 +38,12 @@ COLUMNS = (
     "misfire", "dtd_deg", "dtb_deg",
 )
 REQUIRED = ("spark_advance_deg", "ppp_est_deg", "ppp_true_deg")
+#: Engine cycles behind the newest EngineState whose rows are still open (may still
+#: get frames). In lockstep every frame of a cycle comes before the next cycle's
+#: trigger; in real time the host answers within the cycle (a deadline miss
+#: otherwise), so 64 cycles (1.3 s at 6000 rpm, 7.7 s at 1000) of delay is a peer
+#: that stalled, not a late answer. Memory: ~1 kB per open cylinder-cycle.
+OPEN_CYCLES = 64
 
 
 def ecu_status(s: dict) -> str:
@@ -48,21 +62,37 @@ class RecorderNode(NodeBase):
     dbc_node = "Recorder"
 
     def __init__(self, out_dir: str | Path | None, classic: bool = False, channel: str = "can0",
-                 heartbeat_period_s: float = 0.1, drain_s: float = 0.2):
+                 heartbeat_period_s: float = 0.1, drain_s: float = 0.2,
+                 open_cycles: int = OPEN_CYCLES):
         # it decodes both bus variants: a log may mix FD and classic frames
         super().__init__(classic, heartbeat_period_s, rx_classic=None)
         self.out_dir = Path(out_dir) if out_dir is not None else None
-        self.rows: dict[tuple[int, int], dict] = {}
-        self.commands: list[tuple[int, dict]] = []  # (from_cycle, TestCellCommand signals)
+        self.open_cycles = open_cycles
+        self.open_rows: dict[int, dict[int, dict]] = {}  # cycle -> cylinder -> row
+        # (from_cycle, TestCellCommand signals) of every change still needed by an open
+        # row: the last one in force at the written rows, and those after it
+        self.commands: list[tuple[int, dict]] = []
+        self._latest_command: dict | None = None  # the last change heard
+        self.closed_through: int | None = None  # every row of a cycle <= this is written
+        self.written_rows = 0
+        self._written_incomplete = 0
+        self.late_frames = 0
+        self.late_by_message: dict[str, int] = {}
         self.frames = 0
         self.drain_s = drain_s
         self._bits = 16
         self._last: dict[int, int] = {}
         self.log = None
+        self._csv = self._csv_writer = None
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self._log_tmp = self.out_dir / "can.log.partial"
             self.log = can.CanutilsLogWriter(str(self._log_tmp), channel=channel)
+            self._csv_tmp = self.out_dir / "cycles.csv.partial"
+            self._csv = open(self._csv_tmp, "w", newline="")  # noqa: SIM115 - closed in write
+            self._csv_writer = csv.DictWriter(self._csv, fieldnames=COLUMNS,
+                                              extrasaction="ignore")
+            self._csv_writer.writeheader()
 
     def can_filters(self) -> None:
         return None  # it hears everything
@@ -96,16 +126,23 @@ class RecorderNode(NodeBase):
             # the cyclic repeats of the present state add nothing (and would pile up:
             # they are dated to the test cell's latest cycle, so only what they command
             # tells them from a change)
-            if not self.commands or _differs(self.commands[-1][1], s):
+            if self._latest_command is None or _differs(self._latest_command, s):
                 self.commands.append(command)
+                self._latest_command = s
+                if self._is_closed(command[0]):  # written rows keep the old reference
+                    self._late(name)
             return []
         if "Cylinder" not in s or "Cycle" not in s:
             return []
         cyl = int(s["Cylinder"])
         row = self._row(cyl, int(s["Cycle"]))
+        if row is None:  # its row is written: the frame is in can.log, and counted
+            self._late(name)
+            return []
         if name == "EngineState":
             row.update(rpm=s["EngineSpeed"], map_kpa=s["ManifoldPressure"],
                        water_on=int(s["WaterInjection"] > 0))
+            self._close_through(row["cycle"] - self.open_cycles)
         elif name == "EcuSpark":
             row.update(spark_advance_deg=s["SparkAdvance"], correction_deg=s["Correction"],
                        controller_on=int(s["ClosedLoop"]), ecu_status=ecu_status(s),
@@ -128,10 +165,26 @@ class RecorderNode(NodeBase):
                        dtb_deg=math.nan if mis else s["RapidBurnAngle"])
         return []
 
-    def _row(self, cylinder: int, raw: int) -> dict:
+    def _row(self, cylinder: int, raw: int) -> dict | None:
+        """The open row of the frame's cycle (None: that row is written)."""
         cycle = extend_cycle(raw, self._last.get(cylinder, raw), self._bits)
         self._last[cylinder] = max(cycle, self._last.get(cylinder, cycle))
-        return self.rows.setdefault((cylinder, cycle), {"cycle": cycle, "cylinder": cylinder})
+        if self._is_closed(cycle):
+            return None
+        rows = self.open_rows.get(cycle)
+        if rows is None:
+            rows = self.open_rows[cycle] = {}
+        row = rows.get(cylinder)
+        if row is None:
+            row = rows[cylinder] = {"cycle": cycle, "cylinder": cylinder}
+        return row
+
+    def _is_closed(self, cycle: int) -> bool:
+        return self.closed_through is not None and cycle <= self.closed_through
+
+    def _late(self, message: str) -> None:
+        self.late_frames += 1
+        self.late_by_message[message] = self.late_by_message.get(message, 0) + 1
 
     @staticmethod
     def _reference(cycle: int, commands: list[tuple[int, dict]]) -> tuple[float, int]:
@@ -142,37 +195,68 @@ class RecorderNode(NodeBase):
                 ref, on = s["PppReference"], int(s["ClosedLoopEnable"])
         return ref, on
 
-    def table(self) -> list[dict]:
-        rows = []
-        commands = sorted(self.commands, key=lambda c: c[0])
-        for key in sorted(self.rows, key=lambda k: (k[1], k[0])):
-            row = dict(self.rows[key])
-            row.setdefault("ppp_ref_deg", self._reference(row["cycle"], commands)[0])
-            rows.append(row)
-        return rows
+    def _close_through(self, last: int | None) -> None:
+        """Write the rows of every cycle up to ``last`` (None: all), in (cycle,
+        cylinder) order; from then on they are closed."""
+        if last is not None and self.closed_through is not None and last <= self.closed_through:
+            return
+        cycles = sorted(c for c in self.open_rows if last is None or c <= last)
+        if cycles:
+            commands = sorted(self.commands, key=lambda c: c[0])
+            for cycle in cycles:
+                rows = self.open_rows.pop(cycle)
+                ref = self._reference(cycle, commands)[0]
+                for cylinder in sorted(rows):
+                    self._write_row(rows[cylinder], ref)
+        if last is None:
+            return
+        self.closed_through = last
+        # of the changes in force at or before ``last``, only the latest still matters
+        # (ties: the last heard, as the stable sort by FromCycle makes it)
+        in_force = None
+        for command in self.commands:
+            if command[0] <= last and (in_force is None or command[0] >= in_force[0]):
+                in_force = command
+        self.commands = [c for c in self.commands if c[0] > last or c is in_force]
+
+    def _write_row(self, row: dict, ppp_ref: float) -> None:
+        row.setdefault("ppp_ref_deg", ppp_ref)
+        self.written_rows += 1
+        self._written_incomplete += any(k not in row for k in REQUIRED)
+        if self._csv_writer is not None:
+            self._csv_writer.writerow({k: _fmt(row.get(k)) for k in COLUMNS})
+
+    @property
+    def rows(self) -> int:
+        """Rows of the table so far: written and still open."""
+        return self.written_rows + sum(len(r) for r in self.open_rows.values())
 
     def incomplete_rows(self) -> int:
-        return sum(1 for r in self.rows.values() if any(k not in r for k in REQUIRED))
+        return self._written_incomplete + sum(
+            1 for rows in self.open_rows.values() for r in rows.values()
+            if any(k not in r for k in REQUIRED))
 
     def write(self) -> None:
-        """Close can.log and write cycles.csv (both renamed into place when whole)."""
-        if self.out_dir is None:
-            return
+        """Close can.log and cycles.csv (the rows still open written now), both
+        renamed into place when whole."""
         if self.log is not None:
             self.log.stop()
             self.log = None
             self._log_tmp.replace(self.out_dir / "can.log")
-        tmp = self.out_dir / "cycles.csv.partial"
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-            w.writeheader()
-            for row in self.table():
-                w.writerow({k: _fmt(row.get(k)) for k in COLUMNS})
-        tmp.replace(self.out_dir / "cycles.csv")
+        if self._csv is None:
+            return
+        self._close_through(None)
+        self._csv.close()
+        self._csv = self._csv_writer = None
+        self._csv_tmp.replace(self.out_dir / "cycles.csv")
 
     def summary(self) -> dict:
-        return {"node": self.name, "frames": self.frames, "rows": len(self.rows),
-                "incomplete_rows": self.incomplete_rows(), "faults": self.faults.as_dict()}
+        return {"node": self.name, "frames": self.frames, "rows": self.rows,
+                "incomplete_rows": self.incomplete_rows(),
+                # frames for rows already written (they are in can.log, not the table)
+                "late_frames": self.late_frames,
+                "late_frames_by_message": dict(self.late_by_message),
+                "open_cycles": self.open_cycles, "faults": self.faults.as_dict()}
 
 
 def _differs(a: dict, b: dict) -> bool:

@@ -1,12 +1,17 @@
-"""What a run keeps does not grow with its length: the host keeps its statistics
-in fixed size."""
+"""What a run keeps does not grow with its length: the recorder streams its rows,
+the host keeps its statistics in fixed size."""
 
+import csv
 import math
 
 import numpy as np
 import pytest
 
+from dbc import Encoder
+from pc_host.recorder import COLUMNS, RecorderNode
 from pc_host.stats import RELATIVE_RESOLUTION, LogHistogram, RunningMoments
+
+ENC = Encoder()
 
 
 # ------------------------------------------------------------------ statistics
@@ -49,3 +54,94 @@ def test_running_moments_are_the_mean_and_rms():
         m.add(float(v))
     assert m.mean == pytest.approx(np.mean(x), rel=1e-12)
     assert m.rms == pytest.approx(np.sqrt(np.mean(x**2)), rel=1e-12)
+
+
+# ------------------------------------------------------------------ recorder
+def answer(cyl: int, k: int):
+    return ENC.encode("HostCorrection", {"Cylinder": cyl, "Cycle": k, "Correction": 0.5,
+                                         "PppEstimate": 16.0 + k % 3, "EstimateStatus": "ok"})
+
+
+def cycle_frames(cyl: int, k: int, answered: bool = True) -> list:
+    """One cylinder-cycle's frames (``answered``: with the host's answer), encoded
+    as they are sent (E2E counters in sequence)."""
+    key = {"Cylinder": cyl, "Cycle": k}
+    return [
+        ENC.encode("EngineState", {**key, "EngineSpeed": 1500.0, "ManifoldPressure": 55.0}),
+        ENC.encode("EcuSpark", {**key, "SparkAdvance": 20.0 + k % 5, "Correction": 0.5}),
+        *([answer(cyl, k)] if answered else []),
+        ENC.encode("PlantTruth", {**key, "Misfire": 0, "PppTrue": 16.5, "Imep": 4.5,
+                                  "BrakeTorque": 56.0}),
+        ENC.encode("PlantTruthBurn", {**key, "Mfb50": 10.0, "FlameDevelopmentAngle": 21.0,
+                                      "RapidBurnAngle": 16.0}),
+    ]
+
+
+def command(from_cycle: int, ref: float):
+    return ENC.encode("TestCellCommand", {"ClosedLoopEnable": 1, "FeedbackSource": "ion",
+                                          "PppReference": ref, "WaterInjection": 0.0,
+                                          "FromCycle": from_cycle})
+
+
+def rows_of(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_the_recorder_streams_rows_in_order_and_keeps_only_a_window(tmp_path):
+    """Rows are written once ``open_cycles`` behind the newest EngineState, in (cycle,
+    cylinder) order; the table is renamed into place only by write()."""
+    rec = RecorderNode(tmp_path, open_cycles=4)
+    rec.on_frame(command(0, 16.0), 0.0)
+    for k in range(300):
+        if k == 100:
+            rec.on_frame(command(102, 19.0), 0.0)  # a change two cycles ahead, as sent
+        for cyl in (1, 3):
+            # cylinder 3's answer of cycle 200 comes two cycles late
+            for m in cycle_frames(cyl, k, answered=(cyl, k) != (3, 200)):
+                rec.on_frame(m, 0.0)
+        if k == 202:
+            rec.on_frame(answer(3, 200), 0.0)
+        assert len(rec.open_rows) <= rec.open_cycles + 1
+        assert len(rec.commands) <= 2
+    assert not (tmp_path / "cycles.csv").exists()  # only the partial, until whole
+    assert len(rows_of(tmp_path / "cycles.csv.partial")) > 0  # flushed while running
+    rec.write()
+    assert not (tmp_path / "cycles.csv.partial").exists()
+    rows = rows_of(tmp_path / "cycles.csv")
+    assert [(int(r["cycle"]), int(r["cylinder"])) for r in rows] == [
+        (k, c) for k in range(300) for c in (1, 3)]
+    assert list(rows[0]) == list(COLUMNS)
+    assert [r["ppp_ref_deg"] for r in rows[203:206]] == ["16.0000", "19.0000", "19.0000"]
+    assert rows[2 * 200 + 1]["estimate_status"] == "ok"  # the late answer, within the window
+    s = rec.summary()
+    assert s["rows"] == 600 and s["incomplete_rows"] == 0 and s["late_frames"] == 0
+
+
+def test_a_frame_for_a_written_row_is_counted_not_lost(tmp_path):
+    rec = RecorderNode(tmp_path, open_cycles=2)
+    rec.on_frame(command(0, 16.0), 0.0)
+    for k in range(10):
+        for m in cycle_frames(1, k, answered=k != 3):
+            rec.on_frame(m, 0.0)
+    rec.on_frame(answer(1, 3), 0.0)  # the host's answer of cycle 3 after cycle 9: written
+    rec.on_frame(command(1, 21.0), 0.0)  # a change for written rows
+    rec.write()
+    s = rec.summary()
+    assert s["late_frames"] == 2
+    assert s["late_frames_by_message"] == {"HostCorrection": 1, "TestCellCommand": 1}
+    rows = rows_of(tmp_path / "cycles.csv")
+    assert len(rows) == 10 and s["incomplete_rows"] == 1 == s["rows"] - 9
+    assert rows[3]["ppp_est_deg"] == ""  # written without it, as it was when closed
+    assert rows[0]["ppp_ref_deg"] == "16.0000" and rows[9]["ppp_ref_deg"] == "21.0000"
+    assert (tmp_path / "can.log").read_text().count("\n") == rec.frames == 52  # all logged
+
+
+def test_a_crash_leaves_no_table_under_the_real_name(tmp_path):
+    rec = RecorderNode(tmp_path, open_cycles=2)
+    for k in range(20):
+        for m in cycle_frames(1, k):
+            rec.on_frame(m, 0.0)
+    # no write(): the process died
+    assert not (tmp_path / "cycles.csv").exists()
+    assert (tmp_path / "cycles.csv.partial").exists()
