@@ -782,15 +782,22 @@ def summarise(sc, summaries: dict, wall_s: float, errors: dict, complete: bool) 
     }
 
 
+#: The columns of cycles.csv that :func:`control_figures` reads.
+CONTROL_COLUMNS = ("cycle", "cylinder", "misfire", "ppp_true_deg", "ppp_ref_deg",
+                   "ppp_ref_used_deg", "spark_advance_deg", "controller_on")
+
+
 def control_figures(cycles_csv: Path) -> dict:
     """Step response and settled-window figures per cylinder (pc_host.analysis)."""
     import numpy as np
 
     from pc_host.analysis import read_cycles, step_metrics
 
-    c = read_cycles(cycles_csv)
+    c = read_cycles(cycles_csv, CONTROL_COLUMNS)  # column-wise, only these columns
+    if not c:
+        return {}
     out = {}
-    for cyl in sorted({int(x) for x in c["cylinder"]}):
+    for cyl in np.unique(c["cylinder"]).astype(int).tolist():
         sel = c["cylinder"] == cyl
         true = np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel])
         used = c["ppp_ref_used_deg"][sel] if "ppp_ref_used_deg" in c else None

@@ -27,6 +27,7 @@ two ways:
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 from pathlib import Path
 
@@ -142,14 +143,53 @@ def step_metrics(cycle, ppp_ref, ppp_true, spark, controller_on, band_deg: float
     return out
 
 
-def read_cycles(path: str | Path) -> dict[str, np.ndarray]:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    cols = {}
-    for key in rows[0] if rows else []:
-        vals = [r[key] for r in rows]
+def read_cycles(path: str | Path, columns=None) -> dict[str, np.ndarray]:
+    """The cycle table, column by column: a float array per numeric column (an
+    empty field is NaN), an object array of the strings for any other. Only
+    ``columns`` (names; default all; those the file lacks are left out).
+
+    Read in blocks of ``READ_BLOCK`` rows, each column parsed into its array:
+    no list of row dicts, so a long run's table costs 8 bytes a value, not ~1 kB
+    a row. A file with a header and no rows gives an empty dict."""
+    text: set[str] = set()
+    while True:  # again only if a column turned out not to be numeric after its first block
         try:
-            cols[key] = np.array([float(v) if v != "" else np.nan for v in vals])
-        except ValueError:
-            cols[key] = np.array(vals, dtype=object)
-    return cols
+            return _read_columns(path, columns, text)
+        except _NotNumeric as exc:
+            text.add(exc.column)
+
+
+READ_BLOCK = 2048
+
+
+class _NotNumeric(Exception):
+    def __init__(self, column: str) -> None:
+        self.column = column
+
+
+def _read_columns(path, columns, text: set[str]) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader, None) or []
+        wanted = [(i, k) for i, k in enumerate(header) if columns is None or k in columns]
+        parts: dict[str, list[np.ndarray]] = {k: [] for _, k in wanted}
+        first = True
+        while block := list(itertools.islice(reader, READ_BLOCK)):
+            for i, key in wanted:
+                values = [r[i] for r in block]
+                if key not in text:
+                    try:
+                        parts[key].append(np.fromiter(
+                            (float(v) if v != "" else math.nan for v in values), float,
+                            count=len(values)))
+                        continue
+                    except ValueError:
+                        if not first:  # the blocks before were read as numbers
+                            raise _NotNumeric(key) from None
+                        text.add(key)
+                parts[key].append(np.array(values, dtype=object))
+            first = False
+    if first:  # no rows
+        return {}
+    # one column at a time, its blocks let go as it is joined: ~1x the table, not 2x
+    return {k: np.concatenate(parts.pop(k)) for k in list(parts)}

@@ -41,9 +41,14 @@ def zero_phase_lp(y: np.ndarray) -> np.ndarray:
     return out
 
 
+#: The columns of cycles.csv that :func:`plot_experiment` reads.
+PLOT_COLUMNS = ("cycle", "cylinder", "ppp_ref_deg", "ppp_true_deg", "ppp_est_deg", "misfire",
+                "spark_advance_deg", "torque_nm", "controller_on", "water_on")
+
+
 def plot_experiment(csv_path: str | Path, out_dir: str | Path, title: str = "",
                     cylinder: int = 1) -> Path:
-    c = read_cycles(csv_path)
+    c = read_cycles(csv_path, PLOT_COLUMNS)
     sel = c["cylinder"] == cylinder
     cyc = c["cycle"][sel]
     ref, true, est = c["ppp_ref_deg"][sel], c["ppp_true_deg"][sel], c["ppp_est_deg"][sel]

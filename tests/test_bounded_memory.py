@@ -1,5 +1,5 @@
 """What a run keeps does not grow with its length: the recorder streams its rows,
-the host keeps its statistics in fixed size."""
+the host keeps its statistics in fixed size, the analysis reads the table by column."""
 
 import csv
 import math
@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from dbc import Encoder
+from pc_host import analysis
+from pc_host.analysis import read_cycles
 from pc_host.recorder import COLUMNS, RecorderNode
 from pc_host.stats import RELATIVE_RESOLUTION, LogHistogram, RunningMoments
 
@@ -145,3 +147,20 @@ def test_a_crash_leaves_no_table_under_the_real_name(tmp_path):
     # no write(): the process died
     assert not (tmp_path / "cycles.csv").exists()
     assert (tmp_path / "cycles.csv.partial").exists()
+
+
+# ------------------------------------------------------------------ analysis
+def test_read_cycles_by_column_as_the_row_reader_did(tmp_path, monkeypatch):
+    monkeypatch.setattr(analysis, "READ_BLOCK", 3)  # several blocks
+    path = tmp_path / "t.csv"
+    path.write_text("a,b,s,late\n1,,x,1\n2,2.5,y,2\n3,nan,z,3\n4,1e3,w,4\n5,,v,text\n")
+    c = read_cycles(path)
+    assert list(c) == ["a", "b", "s", "late"]
+    np.testing.assert_array_equal(c["a"], [1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(c["b"], [np.nan, 2.5, np.nan, 1000.0, np.nan])
+    assert c["s"].dtype == object and c["s"].tolist() == list("xyzwv")
+    # text only in a later block: the whole column is text, as before
+    assert c["late"].dtype == object and c["late"].tolist() == ["1", "2", "3", "4", "text"]
+    assert list(read_cycles(path, ("b", "a", "nope"))) == ["a", "b"]
+    path.write_text("a,b\n")
+    assert read_cycles(path) == {}
