@@ -414,11 +414,74 @@ def one_cpu(enabled: bool = True):
         os.sched_setaffinity(0, allowed)
 
 
+def _rss_mb() -> float | None:
+    """This process's resident set size now (Linux), in MB."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+class RunStatus:
+    """``ionspark run --status FILE``: every ``period_s`` a JSON line with how the
+    run is doing, read from the nodes' counters by the launcher's own thread
+    (the nodes are not touched, nor slowed): elapsed time, cylinder-cycles,
+    the process's RSS, deadline misses, missed spark latches and plant
+    overruns (totals so far), the host's latency over the interval since the
+    last line (from its histogram: p50/p99/max, within one bin), the
+    recorder's open cycles, rows written and late frames, and the frames
+    waiting in each node's receive queue. A last line with ``"end": true``
+    after the loop stopped. For soaks and long hardware-in-the-loop runs."""
+
+    def __init__(self, path: Path, period_s: float, nodes: dict, buses: dict, t0: float):
+        self.file = open(path, "w", buffering=1)  # noqa: SIM115 - closed in close()
+        self.period_s, self.nodes, self.buses, self.t0 = period_s, nodes, buses, t0
+        self.next = t0 + period_s
+        self._latency = nodes["host"].latency_ms.snapshot()
+
+    def poll(self, now: float, end: bool = False) -> None:
+        if self.file is None or (not end and now < self.next):
+            return
+        self.next = now + self.period_s
+        plant, ecu, host, rec = (self.nodes[r] for r in ("plant", "ecu", "host", "recorder"))
+        counts, bounds = host.latency_ms.since(self._latency)
+        self._latency = [a + b for a, b in zip(self._latency, counts, strict=True)]
+
+        def ms(x: float) -> float | None:
+            return x if math.isfinite(x) else None
+
+        line = {
+            "t_s": round(now - self.t0, 3), "cylinder_cycles": plant.published,
+            "rss_mb": _rss_mb(), "deadline_misses": ecu.deadline_misses,
+            "spark_missing": plant.spark_missing, "plant_overruns": plant.overruns,
+            "host_latency_ms": {"n": sum(counts),
+                                **{k: ms(host.latency_ms.percentile(q, counts, bounds))
+                                   for k, q in (("p50", 50), ("p99", 99), ("max", 100))}},
+            "recorder_open_cycles": len(rec.open_rows), "recorder_rows": rec.written_rows,
+            "late_frames": rec.late_frames,
+            "rx_backlog": {r: b.queue.qsize() for r, b in self.buses.items()},
+        }
+        if end:
+            line["end"] = True
+        self.file.write(json.dumps(line) + "\n")
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+
+
 def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
                 timeout_s: float, real_bus: can.BusABC | None = None,
-                channel_name: str = DEFAULT_CHANNEL) -> dict:
+                channel_name: str = DEFAULT_CHANNEL, status: Path | None = None,
+                status_period_s: float = 10.0) -> dict:
     """All nodes as threads on one python-can virtual bus; with ``real_bus``, that
-    bus is joined to it by a :class:`Gateway` (``--spawn threads``)."""
+    bus is joined to it by a :class:`Gateway` (``--spawn threads``); with
+    ``status``, a :class:`RunStatus` line there every ``status_period_s``."""
     from dbc.runtime import NodeRunner, SharedFrameVirtualBus, start_thread
 
     channel = f"ionspark-{uuid.uuid4().hex[:8]}"
@@ -441,6 +504,8 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     pinned = contextlib.ExitStack()
     cpu = pinned.enter_context(one_cpu(sc.pace == "lockstep"))
     t0 = time.monotonic()
+    monitor = (RunStatus(status, status_period_s, nodes, buses, t0) if status is not None
+               else None)
     if gateway is not None:
         gateway.start()
     threads = {r: start_thread(runners[r]) for r in ROLES}
@@ -448,6 +513,8 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
         while threads["plant"].is_alive() and not stop.is_set():
             threads["plant"].join(0.25)
             bar.update(plant.published)
+            if monitor is not None:
+                monitor.poll(time.monotonic())
             if time.monotonic() - t0 > timeout_s:
                 stop.set()
                 raise UsageError(f"run did not finish within {timeout_s:g} s")
@@ -456,6 +523,9 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
         stop.set()
         for t in threads.values():
             t.join(5.0)
+        if monitor is not None:
+            monitor.poll(time.monotonic(), end=True)
+            monitor.close()
         for b in buses.values():
             b.shutdown()
         counts = gateway.close() if gateway is not None else None
@@ -862,6 +932,13 @@ def cmd_run(args: argparse.Namespace):
     virtual = cfg["interface"] == "virtual"
     spawn = "threads" if virtual else (getattr(args, "spawn", None)
                                        or default_spawn(cfg["interface"]))
+    status = {"status": Path(args.status), "status_period_s": args.status_period} \
+        if getattr(args, "status", None) else {}
+    if status and not (virtual or spawn == "threads"):
+        raise UsageError("--status reads the nodes in this process: it needs them as "
+                         "threads (the virtual bus, or --spawn threads)")
+    if status:
+        check_output_file("--status", args.status)  # before the run, not after an hour
     if not args.quiet:
         where = ("virtual bus, nodes as threads" if virtual
                  else f"{_describe(cfg)}, nodes as threads sharing one connection"
@@ -870,13 +947,15 @@ def cmd_run(args: argparse.Namespace):
               f"{configs['plant'].cylinders} cylinder(s)) on {where} -> {out_dir}",
               file=sys.stderr)
     if virtual:
-        summary = run_threads(sc, configs, args.classic, out_dir, not args.quiet, timeout)
+        summary = run_threads(sc, configs, args.classic, out_dir, not args.quiet, timeout,
+                              **status)
     elif spawn == "threads":
         bus = open_bus(args, cfg)
         try:
             summary = run_threads(sc, configs, args.classic, out_dir, not args.quiet, timeout,
                                   real_bus=bus,
-                                  channel_name=str(cfg.get("channel", cfg["interface"])))
+                                  channel_name=str(cfg.get("channel", cfg["interface"])),
+                                  **status)
         finally:
             bus.shutdown()
         summary["bus"] = {"interface": cfg["interface"], "channel": cfg.get("channel"),
@@ -1036,6 +1115,12 @@ def register(sub) -> None:
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--json", action="store_true", help="print summary.json")
+    p.add_argument("--status", metavar="FILE",
+                   help="every --status-period s a JSON line in FILE: cylinder-cycles, RSS, "
+                        "deadline misses, host latency of the interval, recorder, receive "
+                        "backlogs (nodes as threads: the virtual bus or --spawn threads)")
+    p.add_argument("--status-period", type=positive_float, default=10.0, metavar="S",
+                   help="seconds between --status lines (default 10)")
     p.add_argument("--spawn", choices=SPAWN_MODES,
                    help="how the nodes run on a real interface: fork (processes copied from "
                         "this one, nothing imported twice; the default on socketcan, kvaser, "

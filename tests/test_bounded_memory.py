@@ -164,3 +164,28 @@ def test_read_cycles_by_column_as_the_row_reader_did(tmp_path, monkeypatch):
     assert list(read_cycles(path, ("b", "a", "nope"))) == ["a", "b"]
     path.write_text("a,b\n")
     assert read_cycles(path) == {}
+
+
+# ------------------------------------------------------------------ run status
+def test_run_status_lines_add_up_to_the_run(tmp_path):
+    """``ionspark run --status``: a line per period and one at the end; the host's
+    latency counts of the intervals add up to its estimates, and the table is whole."""
+    import json
+
+    import ionspark
+
+    out, status = tmp_path / "out", tmp_path / "status.jsonl"
+    assert ionspark.main(["run", "--scenario", "controller-on", "--cycles", "400", "--out",
+                          str(out), "--quiet", "--no-plots", "--status", str(status),
+                          "--status-period", "0.1"]) == 0
+    lines = [json.loads(x) for x in status.read_text().splitlines()]
+    summary = json.loads((out / "summary.json").read_text())
+    assert lines[-1].get("end") and not any(x.get("end") for x in lines[:-1])
+    assert lines[-1]["cylinder_cycles"] == 400 == summary["cycles"]
+    done = [x["cylinder_cycles"] for x in lines]
+    assert done == sorted(done)
+    assert sum(x["host_latency_ms"]["n"] for x in lines) == summary["nodes"]["host"]["estimates"]
+    assert all(x["rss_mb"] > 0 and x["recorder_open_cycles"] <= 65 for x in lines)
+    rec = summary["nodes"]["recorder"]
+    assert rec["rows"] == 400 and rec["incomplete_rows"] == rec["late_frames"] == 0
+    assert len(rows_of(out / "cycles.csv")) == 400
