@@ -17,9 +17,12 @@
    counters, the loop is not touched); each becomes a row of the table as it
    arrives: RSS, host latency p50/p99/max of the interval, deadline misses,
    missed spark latches and plant overruns of the interval, the recorder's open
-   cycles and the longest receive queue of a node. Baseline: the first interval (RSS and p99 as
-   ratios to it). Verdict: memory flat (the last RSS within 5 % of the first
-   interval's), every row present, deadline misses under ``--max-miss-rate``.
+   cycles and the longest receive queue of a node. Baseline: the first interval
+   (RSS and p99 as ratios to it). Soak verdict: memory flat (the last RSS within
+   5 % of the first interval's), every row present, and no drift (the median p99
+   of the last third of the intervals within 1.5x of the first third's); beside
+   it, whether the deadline misses stayed under ``--max-miss-rate`` (on a shared
+   machine they follow the other load: see the plant overruns).
 
 Benchmarks print figures, they are not timed tests. The last line is a JSON
 object with the figures.
@@ -41,6 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "controller-on"
 RSS_GOAL = 1.2  # long / short peak RSS, lockstep
 RSS_FLAT = 1.05  # real time: last RSS / first interval's
+P99_DRIFT = 1.5  # real time: host p99, last third of the run / first third
 
 
 def run(out: Path, argv: list[str], period: float, show) -> dict:
@@ -193,8 +197,13 @@ def realtime(args, tmp: Path) -> dict:
           f"{_f(s['host_latency_ms_p99'])} ms, max "
           f"{_f(s['nodes']['host']['host_latency_ms_max'])} ms; p99 drift (last third / "
           f"first third of the intervals, medians) {_f(drift)}x")
-    ok = flat and complete and ok_misses
-    print(f"  verdict: {'PASS' if ok else 'FAIL'}\n")
+    stable = drift <= P99_DRIFT
+    ok = flat and complete and stable
+    print(f"  soak verdict (memory flat, every row, p99 drift <= {P99_DRIFT:g}x): "
+          f"{'PASS' if ok else 'FAIL'}; real-time deadlines: "
+          f"{'PASS' if ok_misses else 'FAIL'}"
+          + ("" if ok_misses else f" ({plant['realtime_overruns']} plant overruns: the "
+                                  "loop did not get the CPU it needed)") + "\n")
     return {"seconds": args.seconds, "rpm": args.rpm, "cylinders": args.cylinders,
             "cylinder_cycles": s["cycles"], "rss_first_mb": rss0, "rss_end_mb": rss_end,
             "rss_ratio": rss_end / rss0, "peak_rss_mb": r["peak_rss_mb"],
@@ -205,6 +214,7 @@ def realtime(args, tmp: Path) -> dict:
             "host_latency_ms_p99": s["host_latency_ms_p99"],
             "host_latency_ms_max": s["nodes"]["host"]["host_latency_ms_max"],
             "p99_drift_ratio": drift, "rows_complete": complete, "pass": ok,
+            "deadlines_pass": ok_misses,
             "intervals": [{k: x[k] for k in ("t_s", "cylinder_cycles", "rss_mb",
                                              "host_latency_ms", "deadline_misses")}
                           for x in samples]}
