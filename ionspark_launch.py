@@ -437,15 +437,27 @@ class RunStatus:
     waiting in each node's receive queue. A last line with ``"end": true``
     after the loop stopped. For soaks and long hardware-in-the-loop runs."""
 
-    def __init__(self, path: Path, period_s: float, nodes: dict, buses: dict, t0: float):
+    def __init__(self, path: Path, period_s: float, nodes: dict, buses: dict):
+        self.path = path
         self.file = open(path, "w", buffering=1)  # noqa: SIM115 - closed in close()
-        self.period_s, self.nodes, self.buses, self.t0 = period_s, nodes, buses, t0
-        self.next = t0 + period_s
+        self.period_s, self.nodes, self.buses = period_s, nodes, buses
+        self.start(time.monotonic())
         self._latency = nodes["host"].latency_ms.snapshot()
+
+    def start(self, t0: float) -> None:
+        self.t0, self.next = t0, t0 + self.period_s
 
     def poll(self, now: float, end: bool = False) -> None:
         if self.file is None or (not end and now < self.next):
             return
+        try:
+            self._write(now, end)
+        except OSError as exc:  # a full disk ends the status lines, not the run
+            print(f"ionspark run: --status {self.path}: {exc}; no more status lines",
+                  file=sys.stderr)
+            self.close()
+
+    def _write(self, now: float, end: bool) -> None:
         self.next = now + self.period_s
         plant, ecu, host, rec = (self.nodes[r] for r in ("plant", "ecu", "host", "recorder"))
         counts, bounds = host.latency_ms.since(self._latency)
@@ -471,7 +483,8 @@ class RunStatus:
 
     def close(self) -> None:
         if self.file is not None:
-            self.file.close()
+            with contextlib.suppress(OSError):
+                self.file.close()
             self.file = None
 
 
@@ -501,11 +514,12 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     gateway = Gateway(real_bus, channel, stop) if real_bus is not None else None
     plant = nodes["plant"]
     bar = Progress(plant.total, progress)
+    monitor = RunStatus(status, status_period_s, nodes, buses) if status is not None else None
     pinned = contextlib.ExitStack()
     cpu = pinned.enter_context(one_cpu(sc.pace == "lockstep"))
     t0 = time.monotonic()
-    monitor = (RunStatus(status, status_period_s, nodes, buses, t0) if status is not None
-               else None)
+    if monitor is not None:
+        monitor.start(t0)
     if gateway is not None:
         gateway.start()
     threads = {r: start_thread(runners[r]) for r in ROLES}
