@@ -156,7 +156,14 @@ for _n in NODE_OBJECTS.values():
 def test_any_frame_at_a_node_is_counted_and_answered_with_nothing(role, msg):
     node = NODE_OBJECTS[role]
     before = node.faults.total
-    rows = len(getattr(node, "rows", {}))
+    rows = table_size(node)
     out = node.on_frame(msg, 1.0)
     if node.faults.total > before:  # rejected: nothing comes of it
-        assert out == [] and len(getattr(node, "rows", {})) == rows
+        assert out == [] and table_size(node) == rows
+
+
+def table_size(node) -> int:
+    """Rows a recorder has, written or open (0 for the other nodes)."""
+    if not hasattr(node, "open_rows"):
+        return 0
+    return node.written_rows + sum(len(r) for r in node.open_rows.values())
