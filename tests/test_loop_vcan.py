@@ -647,6 +647,47 @@ def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
     assert nodes["recorder"]["frames_received"] + drops <= sent, counters(summary)
 
 
+@pytest.mark.parametrize("classic", [False, True], ids=["fd", "classic"])
+def test_the_recorder_keeps_every_frame_at_four_cylinders_and_6000_rpm(vcan_channel,
+                                                                      tmp_path, classic):
+    """Real time, 4 cylinders at 6000 rpm (200 combustions/s; classic CAN carries 72
+    frames each): the busiest schedule a run of the shipped engine has. In a one-CPU guest
+    the nodes cannot keep up with the crank (misses and overruns, counted), but no frame is
+    lost below them: the recorder logs every frame every other node sent, the kernel
+    drops nothing, and every cylinder-cycle the plant ran has its row."""
+    path = tmp_path / "busy.toml"
+    path.write_text(SCENARIO.format(cycles=40, switch=4).replace(
+        'pace = "lockstep"', 'pace = "realtime"').replace("rpm = 1500.0", "rpm = 6000.0"))
+    out = tmp_path / "out"
+    argv = ["--scenario", str(path), "--cylinders", "4", "--interface", "socketcan",
+            "--channel", vcan_channel, "--quiet", "--no-plots"]
+    rc, summary = run_loop(out, *argv, *(["--classic"] if classic else []))
+    assert summary is not None, f"no summary.json (exit {rc})"
+    nodes = summary["nodes"]
+    assert nodes["plant"]["finished"] and summary["errors"] == {}, counters(summary)
+    assert summary["kernel_drops"] == 0, counters(summary)
+    assert all(n["kernel_drops"] == 0 for n in nodes.values()), counters(summary)
+    assert summary["cycles"] == 160 and len(rows_of(out)) == 160
+    # every frame of every combustion the plant published is in can.log
+    import can
+
+    from dbc import load_contract
+
+    contract = load_contract(classic)
+    per_cycle = {"EngineState": 1, "PlantTruth": 1, "PlantTruthBurn": 1}
+    for b in contract.buffers:
+        per_cycle[b.name] = b.n_segments
+        if b.check.message is not None:
+            per_cycle[b.check.message.name] = 1
+    ids = {contract.message(name).frame_id: name for name in per_cycle}
+    logged = Counter(ids[m.arbitration_id] for m in can.LogReader(str(out / "can.log"))
+                     if m.arbitration_id in ids and not m.is_extended_id)
+    assert logged == {name: n * 160 for name, n in per_cycle.items()}, (logged, counters(summary))
+    print(f"4 x 6000 rpm {'classic' if classic else 'FD'}: {sum(logged.values())} plant frames, "
+          f"all logged; {summary['deadline_misses']} deadline misses, "
+          f"{nodes['plant'].get('realtime_overruns')} overruns")
+
+
 def test_an_interface_that_cannot_carry_the_run_is_one_line_and_exit_2(
         vcan_channel, tmp_path, capfd, monkeypatch):
     """No such interface, python-can's configuration naming none, an interface that is
