@@ -114,6 +114,7 @@ class HostNode(NodeBase):
         self.status_counts: dict[str, int] = {}
         self.truth_error = RunningMoments()  # ion estimate - pressure PPP, for validation
         self.last_cycle: dict[int, int] = {}
+        self.applied: dict[int, float] = {}  # the correction each cylinder's ECU last applied
         self._bits = self.rx.contract.cycle_signal(self.rx.contract.message("EcuSpark")).length
         self.perf = clock
 
@@ -278,7 +279,10 @@ class HostNode(NodeBase):
     def _answer(self, cyc: _Cycle, ppp: float, status: str, t_rx: float):
         cyc.answered = True
         self.timers.cancel((cyc.cylinder, cyc.cycle))
-        applied = float(cyc.spark["Correction"]) if cyc.spark is not None else 0.0
+        if cyc.spark is not None:
+            applied = self.applied[cyc.cylinder] = float(cyc.spark["Correction"])
+        else:  # no spark command came (a missed latch): the ECU still holds the last one
+            applied = self.applied.get(cyc.cylinder, 0.0)
         ok = status == "ok" and math.isfinite(ppp)
         thermal = None
         if ok and cyc.ion is not None and self._thermal is not None:

@@ -158,3 +158,29 @@ def test_a_stray_stopping_heartbeat_does_not_end_the_recording():
     for t in (0.7, 0.8, 0.9):
         rec.on_timer(t)
     assert rec.finished
+
+
+def test_a_cycle_without_its_spark_command_keeps_the_correction_the_ecu_holds():
+    """Buffers without their EcuSpark (the spark command missed the latch: a misfire)
+    are answered "misfire" with the correction the ECU last applied, not 0: a late
+    latch must not reset the ECU's integrator."""
+    host = HostNode(HostConfig())
+    host.start(0.0)
+    read = Checker("ECU")
+    ion = np.full(128, 400, np.uint16)
+
+    def correction(frames):
+        rx = [read.check(m) for m in frames]
+        return [r.signals for r in rx if r is not None and r.ok and r.name == "HostCorrection"]
+
+    host.on_frame(ENC.encode("EcuSpark", {"Cylinder": 1, "Cycle": 0, "SparkAdvance": 20.0,
+                                          "Correction": 3.0, "ClosedLoop": 1}), 0.0)
+    out = []
+    for f in segment_buffer("ion", 1, 0, ion, counter=0):
+        out += host.on_frame(f, 0.001)
+    assert correction(out)  # cycle 0 answered
+    out = []
+    for f in segment_buffer("ion", 1, 1, ion, counter=1):  # cycle 1: no EcuSpark
+        out += host.on_frame(f, 0.1)
+    sig = correction(out)[0]
+    assert sig["EstimateStatus"] == "misfire" and sig["Correction"] == pytest.approx(3.0)
