@@ -21,9 +21,11 @@ from dataclasses import dataclass
 
 #: Heartbeat periods of silence after which a peer is gone. Real time: 2 s at 10 Hz
 #: (a node of a loaded PC or of an emulated guest was seen held off the CPU for just
-#: over 1 s, its peers running). Lockstep: 5 s, the loop's own dead-peer delay
-#: (``spark_timeout_s``, ``answer_timeout_s``, ``lockstep_timeout_s``).
-DEAD_PERIODS = {"realtime": 20, "lockstep": 50}
+#: over 1 s, its peers running). Lockstep: 30 s. Nothing there has a deadline, so
+#: taking a peer for dead early only ends the run, and on a loaded one-CPU guest a
+#: healthy plant was seen silent for over 5 s (the ECU and the host then ended and the
+#: plant misfired to its timeout); a dead plant costs 30 s more at the end.
+DEAD_PERIODS = {"realtime": 20, "lockstep": 300}
 #: The most silence one gap between two calls of the watching node can add, in periods.
 STALL_PERIODS = 2
 MAX_EVENTS = 10  # losses and returns kept per peer for the summary

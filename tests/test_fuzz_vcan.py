@@ -156,7 +156,11 @@ def why(summary: dict) -> str:
             "kernel_drops", "rows", "incomplete_rows", "spark_missing", "answer_timeouts",
             "host_latency_ms_p99", "realtime_overruns")
     nodes = {role: {k: n[k] for k in keep if k in n}
-             | {"faults": {r: c for r, c in n["faults"]["counts"].items() if c}}
+             | {"faults": {r: c for r, c in n["faults"]["counts"].items() if c},
+                "stop_reason": n.get("stop_reason"),
+                "peers": {p: {k: v for k, v in s.items() if k != "events"} | {
+                    "events": s.get("events", [])[:3]} for p, s in n.get("peers", {}).items()
+                    if s.get("lost") or s.get("ended")}}
              for role, n in summary.get("nodes", {}).items()}
     return json.dumps({k: summary.get(k) for k in ("complete", "errors", "cycles",
                                                    "test_cell")} | {"nodes": nodes})

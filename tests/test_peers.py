@@ -97,11 +97,13 @@ def test_the_watchers_own_stall_is_not_its_peers_silence():
 def test_lockstep_waits_longer():
     w, rx = watch(pace="lockstep")
     feed(w, rx, beat("Plant"), 0.0)
+    dead = dead_after_s(0.1, "lockstep")
+    assert dead > dead_after_s(0.1, "realtime")
     t = 0.0
-    while t < 4.9:
+    while t < dead - 0.1:
         t += 0.1
         assert w.check(t) == []
-    while t < 5.2:
+    while t < dead + 0.2:
         t += 0.1
         if w.check(t):
             break
