@@ -70,10 +70,6 @@ class CycleWindow:
         ref = self.present(cylinder)
         return 0 if ref is None else ref  # before the first EngineState: a run starts at 0
 
-    def extend(self, cylinder: int, raw: int, bits: int) -> int:
-        """``raw`` (a cycle modulo ``2**bits``) as the cycle nearest the present one."""
-        return extend_cycle(raw, self._reference(cylinder), bits)
-
     def cycle_ok(self, cylinder: int, raw: int, bits: int, engine: bool = False) -> bool:
         """Whether a frame of ``cylinder`` carrying cycle ``raw`` is inside the window
         (``engine``: the frame is an ``EngineState``, which may only move forward, or
