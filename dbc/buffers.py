@@ -319,8 +319,7 @@ class BufferAssembler:
         return self._check_rx
 
     def _plausible(self, cylinder: int, raw: int, bits: int) -> bool:
-        w = self.window
-        return w is None or (w.cylinder_ok(cylinder) and w.cycle_ok(cylinder, raw, bits))
+        return self.window is None or self.window.frame_ok(cylinder, raw, bits)
 
     def _part(self, spec: BufferSpec, cylinder: int, cycle_raw: int) -> _Partial | None:
         """The buffer being assembled for this frame's combustion (None: it is done)."""

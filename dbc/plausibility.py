@@ -61,6 +61,11 @@ class CycleWindow:
     def cylinder_ok(self, cylinder: object) -> bool:
         return self.cylinders is None or cylinder in self.cylinders
 
+    def frame_ok(self, cylinder: int, raw: int, bits: int) -> bool:
+        """A frame (not an ``EngineState``) about one of the run's cylinders, at a cycle
+        inside the window."""
+        return self.cylinder_ok(cylinder) and self.cycle_ok(cylinder, raw, bits)
+
     def present(self, cylinder: int) -> int | None:
         """The engine's present cycle of ``cylinder`` (its latest ``EngineState``),
         else the newest of any cylinder, else None (no ``EngineState`` yet)."""

@@ -226,8 +226,7 @@ class HostNode(NodeBase):
             _, cylinder, raw = spec.codec.header(bytes(msg.data))  # not the samples
         except ValueError:
             return
-        if not (self.window.cylinder_ok(cylinder)
-                and self.window.cycle_ok(cylinder, raw, spec.cycle_signal.length)):
+        if not self.window.frame_ok(cylinder, raw, spec.cycle_signal.length):
             return
         cyc = self._cycle(cylinder, self._full(cylinder, raw), now)
         key = (cyc.cylinder, cyc.cycle)
