@@ -193,3 +193,113 @@ def _read_columns(path, columns, text: set[str]) -> dict[str, np.ndarray]:
         return {}
     # one column at a time, its blocks let go as it is joined: ~1x the table, not 2x
     return {k: np.concatenate(parts.pop(k)) for k in list(parts)}
+
+
+# ------------------------------------------------------------ loop health
+#: Controller-on rows per cylinder that :func:`loop_health` judges (the latest ones).
+HEALTH_WINDOW = 100
+#: Share of usable ("ok") estimates below which the loop is not closed: with fewer,
+#: the PI-like law of Publ. 5 eq. 4 holds its correction on most cycles and the
+#: spark is the base map's plus a constant.
+MIN_OK_SHARE = 0.5
+#: Span of the correction (deg) below which the loop did not move the spark.
+SPARK_MOVED_DEG = 0.5
+MISSING_STATUS = "missing"  # no HostCorrection was recorded for the row
+
+
+def loop_health(c: dict[str, np.ndarray], last: int = HEALTH_WINDOW) -> dict[str, dict]:
+    """Whether the closed loop really closed, per cylinder, from the cycle table's
+    columns (as :func:`read_cycles` gives them).
+
+    Judged over the last ``last`` controller-on rows of each cylinder (the
+    window, after any start-up): the share of usable ("ok") estimates, the
+    false misfires (the host said misfire while the plant fired: its truth,
+    validation only), the PPP tracking error against the reference actually
+    used (true PPP - :func:`reference_target`, fired rows), the SD of the
+    spark advance, and whether the correction moved the spark at all while
+    the controller was on. ``closed_loop_effective`` is True when the
+    controller was on and at least ``MIN_OK_SHARE`` of the window's estimates
+    were usable; otherwise ``reason`` says why in a few words. Keys
+    ``cylinder_<n>``, in cylinder order."""
+    if last < 1:
+        raise ValueError(f"loop_health: last must be >= 1, not {last}")
+    if not c or "cylinder" not in c or "controller_on" not in c:
+        return {}
+    cylinder = np.asarray(c["cylinder"], float)
+    order = np.argsort(np.asarray(c.get("cycle", np.arange(cylinder.size)), float),
+                       kind="stable")
+    out = {}
+    for cyl in sorted({int(v) for v in cylinder[np.isfinite(cylinder)]}):
+        rows = order[cylinder[order] == cyl]
+        out[f"cylinder_{cyl}"] = _cylinder_health({k: np.asarray(v)[rows] for k, v in c.items()},
+                                                  last)
+    return out
+
+
+def _statuses(c: dict[str, np.ndarray], key: str = "estimate_status") -> np.ndarray:
+    """A text column as strings, an empty field (read as NaN when the whole
+    column was empty) as ``MISSING_STATUS``."""
+    n = len(c["cylinder"])
+    if key not in c:
+        return np.full(n, MISSING_STATUS, dtype=object)
+    values = [v if isinstance(v, str) and v else MISSING_STATUS for v in c[key]]
+    return np.array(values, dtype=object)
+
+
+def _column(c: dict[str, np.ndarray], key: str) -> np.ndarray | None:
+    return np.asarray(c[key], float) if key in c else None
+
+
+def _cylinder_health(c: dict[str, np.ndarray], last: int) -> dict:
+    on = np.nan_to_num(np.asarray(c["controller_on"], float)) > 0
+    on_rows = np.flatnonzero(on)
+    window = on_rows[-last:]
+    status = _statuses(c)[window]
+    counts = {s: int(n) for s, n in zip(*np.unique(status.astype(str), return_counts=True),
+                                        strict=True)} if window.size else {}
+    ok_share = counts.get("ok", 0) / window.size if window.size else None
+    misfire = _column(c, "misfire")
+    fired = None if misfire is None else misfire[window] == 0
+    has_truth = fired is not None and np.isfinite(misfire[window]).any()
+    false_misfire = None
+    if has_truth and fired.any():
+        false_misfire = float(np.mean(status[fired] == "misfire"))
+    ppp_error = None
+    true = _column(c, "ppp_true_deg")
+    if has_truth and true is not None and "ppp_ref_deg" in c:
+        target = reference_target(c["ppp_ref_deg"], _column(c, "ppp_ref_used_deg"))
+        err = (true - target)[window][fired]
+        if np.isfinite(err).any():
+            ppp_error = float(np.nanmean(err))
+    correction = _column(c, "correction_deg")
+    span = None
+    if correction is not None and np.isfinite(correction[on_rows]).any():
+        span = float(np.nanmax(correction[on_rows]) - np.nanmin(correction[on_rows]))
+    spark = _column(c, "spark_advance_deg")
+    sa = spark[window][np.isfinite(spark[window])] if spark is not None else np.empty(0)
+    effective = ok_share is not None and ok_share >= MIN_OK_SHARE
+    return {
+        "controller_on_cycles": int(on_rows.size),
+        "window_cycles": int(window.size),
+        "ok_share": ok_share,
+        "false_misfire_share": false_misfire,
+        "spark_moved": span is not None and span >= SPARK_MOVED_DEG,
+        "correction_span_deg": span,
+        "ppp_error_deg": ppp_error,
+        "sa_sd_deg": float(np.std(sa)) if sa.size > 1 else None,
+        "status_counts": counts,
+        "closed_loop_effective": effective,
+        "reason": None if effective else _reason(on_rows.size, window.size, counts),
+    }
+
+
+def _reason(on_cycles: int, window: int, counts: dict[str, int]) -> str:
+    """Why the loop did not close, in a few words (the unusable statuses, most
+    frequent first)."""
+    if on_cycles == 0:
+        return "controller never on"
+    ok = counts.get("ok", 0)
+    bad = sorted(((n, s) for s, n in counts.items() if s != "ok"), reverse=True)
+    why = ", ".join(f"{s} {100 * n / window:.0f} %" for n, s in bad)
+    return (f"only {100 * ok / window:.0f} % of the last {window} estimates usable"
+            + (f" ({why})" if why else ""))

@@ -1,0 +1,153 @@
+"""loop_health on made-up cycle tables whose answer is known, and on a real run."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pc_host.analysis import loop_health, read_cycles
+
+
+def table(n=200, cylinders=(1,), on_from=50, status="ok", misfire=0.0, ppp_true=16.0,
+          ref=16.0, correction=None, spark=None):
+    """A cycle table of ``n`` cycles per cylinder; scalars or per-cycle arrays."""
+    rows = {k: [] for k in ("cycle", "cylinder", "controller_on", "estimate_status", "misfire",
+                            "ppp_true_deg", "ppp_ref_deg", "ppp_ref_used_deg",
+                            "correction_deg", "spark_advance_deg")}
+    k = np.arange(n)
+    corr = np.where(k >= on_from, np.linspace(0, 2, n), 0.0) if correction is None else correction
+    sa = 20.0 + np.asarray(corr) if spark is None else spark
+    for cyl in cylinders:
+        rows["cycle"] += list(k)
+        rows["cylinder"] += [cyl] * n
+        rows["controller_on"] += list((k >= on_from).astype(float))
+        rows["estimate_status"] += list(np.broadcast_to(np.asarray(status, object), n))
+        rows["misfire"] += list(np.broadcast_to(misfire, n))
+        rows["ppp_true_deg"] += list(np.broadcast_to(ppp_true, n))
+        rows["ppp_ref_deg"] += list(np.broadcast_to(ref, n))
+        rows["ppp_ref_used_deg"] += list(np.broadcast_to(ref, n))
+        rows["correction_deg"] += list(np.broadcast_to(corr, n))
+        rows["spark_advance_deg"] += list(np.broadcast_to(sa, n))
+    return {key: np.array(v, dtype=object if key == "estimate_status" else float)
+            for key, v in rows.items()}
+
+
+def test_a_loop_with_usable_estimates_is_effective():
+    h = loop_health(table())["cylinder_1"]
+    assert h["controller_on_cycles"] == 150 and h["window_cycles"] == 100
+    assert h["ok_share"] == 1.0 and h["status_counts"] == {"ok": 100}
+    assert h["closed_loop_effective"] is True and h["reason"] is None
+    assert h["spark_moved"] is True
+    assert h["false_misfire_share"] == 0.0
+    assert abs(h["ppp_error_deg"]) < 1e-12
+
+
+def test_controller_never_on():
+    h = loop_health(table(on_from=10**6))["cylinder_1"]
+    assert h["controller_on_cycles"] == 0 and h["window_cycles"] == 0
+    assert h["ok_share"] is None and h["closed_loop_effective"] is False
+    assert h["reason"] == "controller never on"
+    assert h["spark_moved"] is False
+
+
+def test_mostly_unusable_estimates_are_not_effective_and_the_reason_names_them():
+    n = 200
+    status = np.array(["ok"] * n, object)
+    status[100:181] = "no_post_flame"  # 81 of the last 100
+    status[181:198] = "misfire"  # 17
+    h = loop_health(table(n=n, status=status))["cylinder_1"]
+    assert h["ok_share"] == pytest.approx(0.02)
+    assert h["status_counts"] == {"ok": 2, "no_post_flame": 81, "misfire": 17}
+    assert h["closed_loop_effective"] is False
+    assert h["reason"] == ("only 2 % of the last 100 estimates usable "
+                           "(no_post_flame 81 %, misfire 17 %)")
+    # the window is the last 100: the 50 ok cycles before it do not count
+    assert loop_health(table(n=n, status=status), last=150)["cylinder_1"]["ok_share"] > 0.3
+
+
+def test_half_usable_is_the_threshold():
+    status = np.array(["ok", "poor_fit"] * 100, object)
+    assert loop_health(table(status=status))["cylinder_1"]["closed_loop_effective"] is True
+    status[-1] = status[-2] = "poor_fit"  # 49 of 100
+    h = loop_health(table(status=status))["cylinder_1"]
+    assert h["closed_loop_effective"] is False and h["ok_share"] == pytest.approx(0.49)
+
+
+def test_false_misfires_are_host_misfires_on_fired_cycles_only():
+    n = 200
+    status = np.array(["ok"] * n, object)
+    misfire = np.zeros(n)
+    status[150:160] = "misfire"  # the plant fired: false
+    status[160:170] = "misfire"
+    misfire[160:170] = 1  # the plant misfired too: a true detection
+    h = loop_health(table(n=n, status=status, misfire=misfire))["cylinder_1"]
+    assert h["false_misfire_share"] == pytest.approx(10 / 90)  # of the 90 fired cycles
+
+
+def test_without_plant_truth_the_truth_figures_are_none():
+    c = table()
+    c["misfire"][:] = np.nan
+    c["ppp_true_deg"][:] = np.nan
+    h = loop_health(c)["cylinder_1"]
+    assert h["false_misfire_share"] is None and h["ppp_error_deg"] is None
+    del c["misfire"], c["ppp_true_deg"]
+    h = loop_health(c)["cylinder_1"]
+    assert h["false_misfire_share"] is None and h["ppp_error_deg"] is None
+    assert h["closed_loop_effective"] is True  # judged on the estimates, not on truth
+
+
+def test_tracking_error_is_against_the_reference_used_over_fired_rows():
+    n = 200
+    true = np.full(n, 18.0)
+    misfire = np.zeros(n)
+    true[-10:], misfire[-10:] = 60.0, 1  # misfired cycles' "PPP" is not the loop's error
+    c = table(n=n, ppp_true=true, misfire=misfire)
+    c["ppp_ref_used_deg"][:] = 17.0  # a trim of +1 deg on the commanded 16
+    assert loop_health(c)["cylinder_1"]["ppp_error_deg"] == pytest.approx(1.0)
+
+
+def test_a_spark_that_never_moved_and_its_sd():
+    n = 200
+    flat = loop_health(table(n=n, correction=np.full(n, 0.3)))["cylinder_1"]
+    assert flat["spark_moved"] is False and flat["sa_sd_deg"] == pytest.approx(0.0)
+    # a correction that moved before the controller came on does not count
+    early = np.where(np.arange(n) < 50, np.linspace(-5, 5, n), 0.0)
+    assert loop_health(table(n=n, correction=early))["cylinder_1"]["spark_moved"] is False
+    wobble = 20 + np.where(np.arange(n) % 2, 1.0, -1.0)
+    h = loop_health(table(n=n, spark=wobble))["cylinder_1"]
+    assert h["sa_sd_deg"] == pytest.approx(1.0)
+
+
+def test_every_cylinder_present_is_judged_on_its_own_rows():
+    c = table(cylinders=(1, 2, 3, 5, 8))
+    bad = c["cylinder"] == 3
+    c["estimate_status"][bad] = "no_post_flame"
+    h = loop_health(c)
+    assert list(h) == ["cylinder_1", "cylinder_2", "cylinder_3", "cylinder_5", "cylinder_8"]
+    assert [v["closed_loop_effective"] for v in h.values()] == [True, True, False, True, True]
+    assert all(v["window_cycles"] == 100 for v in h.values())
+
+
+def test_rows_out_of_cycle_order_and_missing_statuses():
+    c = table()
+    c["estimate_status"][-5:] = ""  # no HostCorrection recorded
+    perm = np.random.default_rng(1).permutation(len(c["cycle"]))
+    h = loop_health({k: v[perm] for k, v in c.items()})["cylinder_1"]
+    assert h["status_counts"] == {"ok": 95, "missing": 5}
+    with pytest.raises(ValueError, match="last"):
+        loop_health(c, last=0)
+    assert loop_health({}) == {}
+
+
+def test_loop_health_of_a_real_run(tmp_path):
+    import ionspark
+
+    out = tmp_path / "out"
+    assert ionspark.main(["run", "--scenario", "controller-on", "--cycles", "160", "--out",
+                          str(out), "--quiet", "--no-plots"]) == 0
+    h = loop_health(read_cycles(out / "cycles.csv"))["cylinder_1"]
+    assert h["closed_loop_effective"] is True and h["spark_moved"] is True
+    assert h["window_cycles"] == 90  # the controller comes on at cycle 70
+    assert h["ok_share"] > 0.6 and h["false_misfire_share"] < 0.05
+    assert sum(h["status_counts"].values()) == 90
+    json.dumps(h)  # summary.json material
