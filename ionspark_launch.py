@@ -1247,13 +1247,15 @@ CONTROL_COLUMNS = ("cycle", "cylinder", "misfire", "ppp_true_deg", "ppp_ref_deg"
                    "ppp_ref_used_deg", "spark_advance_deg", "controller_on")
 
 
-def control_figures(cycles_csv: Path) -> dict:
-    """Step response and settled-window figures per cylinder (pc_host.analysis)."""
+def control_figures(cycles_csv: Path | dict) -> dict:
+    """Step response and settled-window figures per cylinder (pc_host.analysis), from
+    cycles.csv or its columns as read."""
     import numpy as np
 
     from pc_host.analysis import read_cycles, step_metrics
 
-    c = read_cycles(cycles_csv, CONTROL_COLUMNS)  # column-wise, only these columns
+    c = (read_cycles(cycles_csv, CONTROL_COLUMNS) if isinstance(cycles_csv, Path)
+         else cycles_csv)  # column-wise, only these columns
     if not c:
         return {}
     out = {}
@@ -1269,7 +1271,14 @@ def control_figures(cycles_csv: Path) -> dict:
 
 def write_results(summary: dict, out_dir: Path, plots: bool) -> None:
     if (out_dir / "cycles.csv").exists() and summary["cycles"]:
-        summary["control"] = control_figures(out_dir / "cycles.csv")
+        from pc_host.analysis import HEALTH_COLUMNS, loop_health, read_cycles
+        from pc_host.loop_report import overall_effective
+
+        c = read_cycles(out_dir / "cycles.csv", CONTROL_COLUMNS + HEALTH_COLUMNS)
+        summary["control"] = control_figures(c)
+        summary["loop_health"] = loop_health(c)
+        # True: every cylinder's loop closed; None: the controller was never on
+        summary["closed_loop_effective"] = overall_effective(summary["loop_health"])
     tmp = out_dir / "summary.json.partial"
     from ionspark import jsonable
 
@@ -1367,6 +1376,10 @@ def cmd_run(args: argparse.Namespace):
             print(f"test cell: {waits['late_steps']} step(s) late, {waits['step_timeouts']} "
                   f"wait(s) for it timed out ({waits['step_holds']} in all): a change landed "
                   f"after its cycle", file=sys.stderr)
+    from pc_host.loop_report import warnings
+
+    for warning in warnings(summary.get("loop_health", {})):  # even with --quiet and --json
+        print(f"ionspark run: warning: {warning}", file=sys.stderr)
     if not summary["complete"]:
         why = "; ".join([f"{k}: {v}" for k, v in summary["errors"].items()]
                         + list(summary["incomplete"].values())

@@ -205,6 +205,10 @@ MIN_OK_SHARE = 0.5
 #: Span of the correction (deg) below which the loop did not move the spark.
 SPARK_MOVED_DEG = 0.5
 MISSING_STATUS = "missing"  # no HostCorrection was recorded for the row
+#: The columns of cycles.csv that :func:`loop_health` reads.
+HEALTH_COLUMNS = ("cycle", "cylinder", "controller_on", "estimate_status", "misfire",
+                  "ppp_true_deg", "ppp_ref_deg", "ppp_ref_used_deg", "correction_deg",
+                  "spark_advance_deg", "loop_state")
 
 
 def loop_health(c: dict[str, np.ndarray], last: int = HEALTH_WINDOW) -> dict[str, dict]:
@@ -246,6 +250,11 @@ def _statuses(c: dict[str, np.ndarray], key: str = "estimate_status") -> np.ndar
     return np.array(values, dtype=object)
 
 
+def _counts(values: np.ndarray) -> dict[str, int]:
+    names, n = np.unique(values.astype(str), return_counts=True)
+    return {str(k): int(v) for k, v in zip(names, n, strict=True)}
+
+
 def _column(c: dict[str, np.ndarray], key: str) -> np.ndarray | None:
     return np.asarray(c[key], float) if key in c else None
 
@@ -255,8 +264,7 @@ def _cylinder_health(c: dict[str, np.ndarray], last: int) -> dict:
     on_rows = np.flatnonzero(on)
     window = on_rows[-last:]
     status = _statuses(c)[window]
-    counts = {s: int(n) for s, n in zip(*np.unique(status.astype(str), return_counts=True),
-                                        strict=True)} if window.size else {}
+    counts = _counts(status)
     ok_share = counts.get("ok", 0) / window.size if window.size else None
     misfire = _column(c, "misfire")
     fired = None if misfire is None else misfire[window] == 0
@@ -288,6 +296,9 @@ def _cylinder_health(c: dict[str, np.ndarray], last: int) -> dict:
         "ppp_error_deg": ppp_error,
         "sa_sd_deg": float(np.std(sa)) if sa.size > 1 else None,
         "status_counts": counts,
+        # the host's loop state (closed, holding, pressure...) over the window, if recorded
+        "loop_state_counts": _counts(_statuses(c, "loop_state")[window])
+        if "loop_state" in c else None,
         "closed_loop_effective": effective,
         "reason": None if effective else _reason(on_rows.size, window.size, counts),
     }
