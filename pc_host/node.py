@@ -14,6 +14,12 @@ status ``incomplete_buffer`` and an unchanged correction, so the ECU and a
 lockstep plant are not left waiting. A silent ECU is counted (the host goes on
 answering: the plant's cycles without a spark are misfires); a plant whose
 heartbeat has stopped (:mod:`dbc.peers`) ends the host.
+
+Every answer carries the cylinder's loop state (:mod:`pc_host.loop_state`):
+``open``, ``closed``, ``holding`` (no usable ion estimate for
+``fallback_after_cycles``: the correction is held) or pressure feedback,
+selected by the test cell or, with ``fallback = "pressure"``, fallen back to
+by the host on its own; the summary counts the cycles in each.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from dbc import BufferAssembler, extend_cycle, load_contract
 from dbc.runtime import NodeBase, acceptance_filters
 from pc_host.controller import CONTROLLERS, ControlInput, get_controller
 from pc_host.estimators import get_estimator
+from pc_host.loop_state import LoopStates
 from pc_host.stats import DESCRIPTION as LATENCY_METHOD
 from pc_host.stats import LogHistogram, RunningMoments
 from pc_host.thermal_trim import ThermalWindows
@@ -50,6 +57,11 @@ class HostConfig:
     buffer_timeout_s: float = 0.05
     heartbeat_period_s: float = 0.1
     trim_calibration: str = ""  # adaptive controller: a calibration file ("" = the package's)
+    # A cylinder without a usable ion estimate for this many cycles in a row is
+    # "holding" (pc_host.loop_state); with fallback = "pressure" it then feeds its
+    # cylinder pressure back until the ion current gives as many usable ones in a row.
+    fallback: str = "hold"
+    fallback_after_cycles: int = 10
 
     def validate(self) -> None:
         get_estimator(self.estimator)
@@ -64,6 +76,10 @@ class HostConfig:
                 raise ValueError(f"host: trim_calibration is for the adaptive controller, "
                                  f"not {self.controller!r}")
             load_trim_calibration(self.trim_calibration)
+        try:
+            LoopStates(self.fallback, self.fallback_after_cycles)
+        except ValueError as exc:
+            raise ValueError(f"host: {exc}") from None
 
 
 @dataclass
@@ -115,6 +131,9 @@ class HostNode(NodeBase):
         self.truth_error = RunningMoments()  # ion estimate - pressure PPP, for validation
         self.last_cycle: dict[int, int] = {}
         self.applied: dict[int, float] = {}  # the correction each cylinder's ECU last applied
+        self.loops = LoopStates(config.fallback, config.fallback_after_cycles)
+        # estimates while the ECU applied corrections, and the usable ones (progress line)
+        self.applied_estimates = self.applied_ok = 0
         self._bits = self.rx.contract.cycle_signal(self.rx.contract.message("EcuSpark")).length
         self.perf = clock
 
@@ -196,6 +215,7 @@ class HostNode(NodeBase):
             "host_latency_method": LATENCY_METHOD,
             "estimate_minus_pressure_ppp_mean_deg": err.mean,
             "estimate_minus_pressure_ppp_rms_deg": err.rms,
+            "loop_state": self.loops.summary(),
             "faults": self.faults.as_dict(),
             **({"reference_trim": learnt} if (learnt := self.controller.summary()) else {}),
         }
@@ -236,7 +256,7 @@ class HostNode(NodeBase):
     def _maybe_answer(self, cyc: _Cycle, t_rx: float):
         if cyc.answered or cyc.ion is None:
             return []
-        need_pressure = self.feedback == "pressure"
+        need_pressure = self.feedback == "pressure" or self.loops.on_pressure(cyc.cylinder)
         if need_pressure and cyc.pressure_pa is None:
             return []
         if cyc.spark is None:
@@ -252,8 +272,10 @@ class HostNode(NodeBase):
         ppp, status = est.ppp_deg, est.status
         if est.status == "ok":
             cyc.extra["ion_ppp_deg"] = est.ppp_deg
+            cyc.extra["ion_usable"] = True
         if need_pressure:
             ppp, status = ppp_from_pressure(cyc.angles, cyc.pressure_pa), "ok"
+            cyc.extra["fed_pressure"] = True
         out = self._answer(cyc, ppp, status, t_rx)
         self._validate(cyc, cyc.angles)
         return out
@@ -283,6 +305,14 @@ class HostNode(NodeBase):
         else:  # no spark command came (a missed latch): the ECU still holds the last one
             applied = self.applied.get(cyc.cylinder, 0.0)
         ok = status == "ok" and math.isfinite(ppp)
+        fed_pressure = self.feedback == "pressure" or cyc.extra.get("fed_pressure", False)
+        closed_loop = (cyc.spark is not None and bool(cyc.spark["ClosedLoop"])
+                       and not cyc.spark["Fallback"])
+        loop_state = self.loops.update(cyc.cylinder, cyc.extra.get("ion_usable", False),
+                                       closed_loop, pressure_selected=self.feedback == "pressure")
+        if closed_loop:
+            self.applied_estimates += 1
+            self.applied_ok += ok
         thermal = None
         if ok and cyc.ion is not None and self._thermal is not None:
             thermal = self._thermal.features(cyc.ion)
@@ -290,14 +320,13 @@ class HostNode(NodeBase):
             cyc.cylinder, cyc.cycle, ppp, ok, self.ppp_ref, applied,
             rpm=cyc.rpm if cyc.rpm is not None else math.nan,
             map_kpa=cyc.extra.get("map_kpa", math.nan), thermal=thermal,
-            closed_loop=(cyc.spark is not None and bool(cyc.spark["ClosedLoop"])
-                         and not cyc.spark["Fallback"])))
+            closed_loop=closed_loop))
         self.estimates += 1
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
         msg = self.enc.encode("HostCorrection", {
             "Cylinder": cyc.cylinder, "Cycle": cyc.cycle, "Correction": correction,
             "PppEstimate": ppp if math.isfinite(ppp) else 0.0, "EstimateStatus": status,
-            "FeedbackSource": self.feedback})
+            "FeedbackSource": "pressure" if fed_pressure else "ion", "LoopState": loop_state})
         self.latency_ms.add((self.perf() - t_rx) * 1e3)
         return [msg, *self._reference_report(cyc)]
 

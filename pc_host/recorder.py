@@ -38,7 +38,7 @@ COLUMNS = (
     "ppp_ref_deg", "ppp_ref_used_deg", "reference_trim_deg", "ppp_est_deg", "ppp_true_deg",
     "mfb50_true_deg", "torque_nm", "imep_bar",
     "water_on", "controller_on", "estimate_status", "ecu_status", "deadline_miss",
-    "misfire", "dtd_deg", "dtb_deg",
+    "misfire", "dtd_deg", "dtb_deg", "loop_state",
 )
 REQUIRED = ("spark_advance_deg", "ppp_est_deg", "ppp_true_deg")
 #: Engine cycles behind the newest EngineState whose rows are still open (may still
@@ -165,7 +165,9 @@ class RecorderNode(NodeBase):
         elif name == "HostCorrection":
             ok = s["EstimateStatus"] == "ok"
             row.update(ppp_est_deg=s["PppEstimate"] if ok else math.nan,
-                       estimate_status=s["EstimateStatus"])
+                       estimate_status=s["EstimateStatus"],
+                       # the host's loop state (pc_host.loop_state); "none": not reported
+                       loop_state=s["LoopState"] if s["LoopState"] != "none" else None)
         elif name == "HostReference":
             row.update(ppp_ref_used_deg=s["PppReferenceUsed"],
                        reference_trim_deg=s["ReferenceTrim"])
