@@ -320,7 +320,10 @@ def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
 # ------------------------------------------------------------------ one process
 class Progress:
     """Progress on stderr: one line rewritten twice a second on a terminal; on a
-    pipe or a log file a new line every ``log_period_s`` (no \\r soup in CI logs)."""
+    pipe or a log file a new line every ``log_period_s`` (no \\r soup in CI logs).
+    With ``usable`` (the host's usable estimates and all its estimates while the ECU
+    applied corrections), the share so far: a long run whose loop does not close
+    shows it while it runs, not only at the end."""
 
     def __init__(self, total: int, enabled: bool, log_period_s: float = 10.0):
         self.total, self.enabled = total, enabled and total > 0
@@ -329,9 +332,12 @@ class Progress:
         self.t0 = time.monotonic()
         self._last = 0.0 if self.tty else self.t0
         self._shown = -1
+        self._usable: tuple[int, int] | None = None
 
-    def update(self, done: int, force: bool = False) -> None:
+    def update(self, done: int, force: bool = False,
+               usable: tuple[int, int] | None = None) -> None:
         now = time.monotonic()
+        usable = self._usable = usable if usable is not None else self._usable
         if not self.enabled or (not force and now - self._last < self.period):
             return
         if not self.tty and done == self._shown:
@@ -340,6 +346,8 @@ class Progress:
         rate = done / max(now - self.t0, 1e-9)
         eta = f"eta {(self.total - done) / rate:5.1f} s" if rate > 0 else "starting"
         line = f"  {done}/{self.total} cylinder-cycles  {rate:7.0f}/s  {eta} "
+        if usable is not None and usable[1]:
+            line += f" loop on: {100 * usable[0] / usable[1]:3.0f} % usable "
         sys.stderr.write(f"\r{line}" if self.tty else f"{line.rstrip()}\n")
         sys.stderr.flush()
 
@@ -564,7 +572,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
              for r in ROLES}
     runners = {r: NodeRunner(nodes[r], buses[r], time.monotonic, stop) for r in ROLES}
     gateway = Gateway(real_bus, channel, stop) if real_bus is not None else None
-    plant = nodes["plant"]
+    plant, host = nodes["plant"], nodes["host"]
     bar = Progress(plant.total, progress)
     monitor = RunStatus(status, status_period_s, nodes, buses) if status is not None else None
     pinned = contextlib.ExitStack()
@@ -578,7 +586,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     try:
         while threads["plant"].is_alive() and not stop.is_set():
             threads["plant"].join(0.25)
-            bar.update(plant.published)
+            bar.update(plant.published, usable=(host.applied_ok, host.applied_estimates))
             if monitor is not None:
                 monitor.poll(time.monotonic())
             if time.monotonic() - t0 > timeout_s:
