@@ -1,11 +1,14 @@
 """loop_health on made-up cycle tables whose answer is known, and on a real run."""
 
 import json
+import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pc_host.analysis import loop_health, read_cycles
+from pc_host.estimators import KullbackRaw, available_estimators, register
 
 
 def table(n=200, cylinders=(1,), on_from=50, status="ok", misfire=0.0, ppp_true=16.0,
@@ -151,3 +154,83 @@ def test_loop_health_of_a_real_run(tmp_path):
     assert h["ok_share"] > 0.6 and h["false_misfire_share"] < 0.05
     assert sum(h["status_counts"].values()) == 90
     json.dumps(h)  # summary.json material
+
+
+# ------------------------------------------------------------ a run says so
+SCENARIO = (Path(__file__).parents[1] / "pc_host" / "scenarios" / "controller-on.toml"
+            ).read_text()
+
+
+def run_cli(tmp_path, capsys, extra_toml="", *argv):
+    """``ionspark run --json`` of the controller-on scenario plus ``extra_toml``:
+    (exit code, the JSON on stdout, the stderr lines, cycles.csv's columns)."""
+    import ionspark
+
+    scenario = tmp_path / "sc.toml"
+    scenario.write_text(SCENARIO + extra_toml)
+    out = tmp_path / "out"
+    code = ionspark.main(["run", "--scenario", str(scenario), "--out", str(out), "--quiet",
+                          "--no-plots", "--json", *argv])
+    captured = capsys.readouterr()
+    return (code, json.loads(captured.out), captured.err.splitlines(),
+            read_cycles(out / "cycles.csv"))
+
+
+def test_a_loop_that_cannot_close_says_so_on_stderr_and_in_the_summary(tmp_path, capsys):
+    """95 % of the sparks light nothing (the plant misfires): there is nothing to
+    estimate, the host holds its correction, and the run says so."""
+    code, summary, err, c = run_cli(tmp_path, capsys, "\n[plant]\nmisfire_probability = 0.95\n")
+    assert code == 0 and summary["complete"]  # nothing crashed, nothing was lost...
+    assert summary["closed_loop_effective"] is False  # ...and still the loop did not close
+    h = summary["loop_health"]["cylinder_1"]
+    assert h["closed_loop_effective"] is False and h["ok_share"] < 0.2
+    assert h["reason"].startswith(f"only {100 * h['ok_share']:.0f} % of the last 100 estimates")
+    assert err == [f"ionspark run: warning: the loop did not close on cylinder 1: "
+                   f"{100 * h['ok_share']:.0f} % of the last 100 estimates usable (misfire); "
+                   f"holding the map correction"]
+    # the state reaches cycles.csv and the host's summary, one per cylinder-cycle
+    states = set(c["loop_state"])
+    assert {"open", "holding"} <= states <= {"open", "closed", "holding"}
+    counted = summary["nodes"]["host"]["loop_state"]["cycles"]["cylinder_1"]
+    assert sum(counted.values()) == summary["cycles"] and counted["holding"] > 50
+    assert h["loop_state_counts"]["holding"] > 50
+
+
+def test_a_run_whose_controller_never_came_on_has_nothing_to_judge(tmp_path, capsys):
+    code, summary, err, c = run_cli(tmp_path, capsys, "", "--cycles", "40")  # on at 70
+    assert code == 0 and summary["closed_loop_effective"] is None and err == []
+    assert summary["loop_health"]["cylinder_1"]["reason"] == "controller never on"
+    assert set(c["loop_state"]) == {"open"}
+
+
+class DeadIonSensor(KullbackRaw):
+    """An ion-sense chain that sees no post-flame phase in any cycle (a fouled plug,
+    a broken bias circuit): every estimate is ``no_post_flame``. Registered like any
+    estimator and chosen by name in the scenario's [host] section."""
+
+    name = "test-dead-ion-sensor"
+
+    def _estimate(self, cyc):
+        return math.nan, math.nan, False
+
+
+if DeadIonSensor.name not in available_estimators():
+    register(DeadIonSensor)
+
+
+def test_fallback_to_pressure_keeps_the_loop_closed_and_is_announced(tmp_path, capsys):
+    name = DeadIonSensor.name
+    toml = f'\n[host]\nestimator = "{name}"\nfallback = "pressure"\n'
+    code, summary, err, c = run_cli(tmp_path, capsys, toml, "--cycles", "250")
+    h = summary["loop_health"]["cylinder_1"]
+    assert code == 0 and summary["closed_loop_effective"] is True
+    assert h["loop_state_counts"] == {"pressure_fallback": 100}
+    assert abs(h["ppp_error_deg"]) < 1.0 and h["spark_moved"]  # closed, on the pressure
+    assert err == ["ionspark run: warning: ion estimates unusable on cylinder 1: fell back to "
+                   "pressure feedback in 100 % of the last 100 cycles"]
+    # the same engine with the default policy: the loop holds, and says so
+    code, summary, err, c = run_cli(tmp_path, capsys, f'\n[host]\nestimator = "{name}"\n',
+                                    "--cycles", "250")
+    assert summary["closed_loop_effective"] is False
+    assert err[0].endswith("(no_post_flame); holding the map correction")
+    assert summary["loop_health"]["cylinder_1"]["spark_moved"] is False
