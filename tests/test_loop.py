@@ -22,7 +22,7 @@ def run(tmp_path, *argv):
     with open(out / "cycles.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     cols = {k: np.array([float(r[k]) if r[k] not in ("",) else np.nan for r in rows])
-            for k in rows[0] if k not in ("estimate_status", "ecu_status")}
+            for k in rows[0] if k not in ("estimate_status", "ecu_status", "loop_state")}
     cols["estimate_status"] = np.array([r["estimate_status"] for r in rows])
     return out, summary, cols
 

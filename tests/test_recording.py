@@ -99,3 +99,15 @@ def test_the_launcher_accounts_for_a_cycle_no_recorder_heard(tmp_path):
     summary = {"recording": rec}
     assert ionspark_launch._lacking(summary) == (
         "1 of 4 cylinder-cycles lack data: 1 not recorded (cycles 2)")
+
+
+def test_the_hosts_loop_state_reaches_the_table_and_an_unreported_one_stays_empty(tmp_path):
+    frames = cycle_frames(0) + cycle_frames(1)  # HostCorrection without LoopState: "none"
+    for k, state in ((2, "holding"), (3, "pressure_fallback")):
+        frames += cycle_frames(k, host=False)
+        frames.append(ENC.encode("HostCorrection", {
+            "Cylinder": 1, "Cycle": k, "Correction": 0.6, "PppEstimate": 16.5,
+            "EstimateStatus": "no_post_flame", "LoopState": state}))
+    record(tmp_path, frames)
+    rows = recording.read_table(tmp_path / "cycles.csv")
+    assert [r["loop_state"] for r in rows] == ["", "", "holding", "pressure_fallback"]
