@@ -173,6 +173,7 @@ def _read_columns(path, columns, text: set[str]) -> dict[str, np.ndarray]:
         header = next(reader, None) or []
         wanted = [(i, k) for i, k in enumerate(header) if columns is None or k in columns]
         parts: dict[str, list[np.ndarray]] = {k: [] for _, k in wanted}
+        interned: dict[str, dict[str, str]] = {}
         first = True
         while block := list(itertools.islice(reader, READ_BLOCK)):
             for i, key in wanted:
@@ -187,7 +188,11 @@ def _read_columns(path, columns, text: set[str]) -> dict[str, np.ndarray]:
                         if not first:  # the blocks before were read as numbers
                             raise _NotNumeric(key) from None
                         text.add(key)
-                parts[key].append(np.array(values, dtype=object))
+                # one str object per distinct value (a status column of a long run
+                # then costs 8 bytes a row, not ~60)
+                seen = interned.setdefault(key, {})
+                parts[key].append(np.array([seen.setdefault(v, v) for v in values],
+                                           dtype=object))
             first = False
     if first:  # no rows
         return {}

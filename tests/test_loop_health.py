@@ -234,3 +234,12 @@ def test_fallback_to_pressure_keeps_the_loop_closed_and_is_announced(tmp_path, c
     assert summary["closed_loop_effective"] is False
     assert err[0].endswith("(no_post_flame); holding the map correction")
     assert summary["loop_health"]["cylinder_1"]["spark_moved"] is False
+
+
+def test_a_text_column_keeps_one_object_per_distinct_value(tmp_path):
+    path = tmp_path / "c.csv"
+    path.write_text("cycle,estimate_status\n" + "".join(
+        f"{k},{'ok' if k % 3 else 'misfire'}\n" for k in range(5000)))
+    status = read_cycles(path)["estimate_status"]
+    assert list(status[:3]) == ["misfire", "ok", "ok"]
+    assert len({id(v) for v in status}) == 2  # 8 bytes a row, not a str object each
