@@ -13,8 +13,8 @@ loop had no usable ion estimate: the host's ``holding`` (orange: the
 correction held, the map runs on) and ``pressure_fallback`` (purple: the
 pressure fed back instead), from cycles.csv's ``loop_state``; a table without
 that column gets the same rule from ``estimate_status``. A misfired cycle
-has no torque of the engine's making (the dynamometer motors it, some
--50 Nm): it is left out of the torque trace and marked by a red tick.
+has no torque of the engine's making (the dynamometer motors it,
+-30 to -50 Nm): it is left out of the torque trace and marked by a red tick.
 """
 
 from __future__ import annotations
