@@ -39,7 +39,7 @@ from pc_host.stats import DESCRIPTION as LATENCY_METHOD
 from pc_host.stats import LogHistogram, RunningMoments
 from pc_host.thermal_trim import ThermalWindows
 from pc_host.thermal_trim import load as load_trim_calibration
-from pc_host.truth import ppp_from_pressure
+from pc_host.truth import burned_from_pressure, ppp_from_pressure
 
 PA_PER_BAR = 1e5
 LOCKSTEP_BUFFER_TIMEOUT_S = 5.0
@@ -273,8 +273,10 @@ class HostNode(NodeBase):
         if est.status == "ok":
             cyc.extra["ion_ppp_deg"] = est.ppp_deg
             cyc.extra["ion_usable"] = True
-        if need_pressure:
-            ppp, status = ppp_from_pressure(cyc.angles, cyc.pressure_pa), "ok"
+        if need_pressure:  # a motored trace's peak is the compression's: not fed back
+            ppp, status = ((ppp_from_pressure(cyc.angles, cyc.pressure_pa), "ok")
+                           if burned_from_pressure(cyc.angles, cyc.pressure_pa)
+                           else (math.nan, "misfire"))
             cyc.extra["fed_pressure"] = True
         out = self._answer(cyc, ppp, status, t_rx)
         self._validate(cyc, cyc.angles)

@@ -23,6 +23,10 @@ is chosen for measured buffers.
 tests/test_estimators.py asserts 0.15 deg RMS for the default. At very late
 spark, where the combustion peak is about as high as the compression peak at
 TDC, the larger of the two is returned, as the plant's truth does.
+
+Fed back (the pressure-feedback mode of Publ. 2 Sec. 3), a misfired cycle's
+PPP would be its compression peak at TDC: :func:`burned_from_pressure` tells
+the two apart first.
 """
 
 from __future__ import annotations
@@ -85,3 +89,28 @@ def _parabola(x: list[float], y: list[float]) -> tuple[float, float]:
     a = (t2 * m00 - s3 * (t1 * s0 - s1 * t0) + s2 * (t1 * s1 - s2 * t0)) / det
     b = (s4 * (t1 * s0 - s1 * t0) - t2 * m01 + s2 * (s3 * t0 - t1 * s2)) / det
     return a, b
+
+
+#: Mean pressure over ``BURN_TEST_DEG`` after TDC over that at the same angles
+#: before TDC, above which a cycle burned. A motored cycle is nearly symmetric
+#: about TDC, a little lower after it (heat loss, crevice and blow-by): 0.97-0.99
+#: on the plant's measured buffers (360 motored cycles, 800-6500 rpm, 25-100 kPa);
+#: a fired one is well above 1 (the pressure ratio of Publ. 7 Sec. 3, with the
+#: compression stroke as the motored pressure): >= 1.11 for spark at or before
+#: TDC, >= 1.035 even at the ECU's latest spark, 5 deg ATDC.
+BURNED_PRESSURE_RATIO = 1.015
+BURN_TEST_DEG = (20.0, 33.0)  # the buffer starts at 33 deg BTDC
+
+
+def burned_from_pressure(theta_deg: np.ndarray, pressure_pa: np.ndarray) -> bool:
+    """Whether the cycle burned: the expansion stroke's pressure above the
+    compression stroke's at the same crank angles (see ``BURNED_PRESSURE_RATIO``).
+    False for a buffer that does not cover the angles or holds a non-number."""
+    th = np.asarray(theta_deg, dtype=float)
+    p = np.asarray(pressure_pa, dtype=float)
+    lo, hi = BURN_TEST_DEG
+    if th.size < 2 or th[0] > -hi or th[-1] < hi or not np.all(np.isfinite(p)):
+        return False
+    grid = np.arange(lo, hi + 0.5)
+    before = float(np.interp(-grid, th, p).mean())
+    return before > 0.0 and float(np.interp(grid, th, p).mean()) > BURNED_PRESSURE_RATIO * before

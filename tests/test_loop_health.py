@@ -219,13 +219,22 @@ if DeadIonSensor.name not in available_estimators():
 
 
 def test_fallback_to_pressure_keeps_the_loop_closed_and_is_announced(tmp_path, capsys):
+    """A dead ion sensor, and 10 % of the sparks light nothing: the pressure is fed
+    back, except on the misfires (their compression peak at TDC would pull the
+    spark 1.6 deg late each)."""
     name = DeadIonSensor.name
-    toml = f'\n[host]\nestimator = "{name}"\nfallback = "pressure"\n'
+    toml = (f'\n[host]\nestimator = "{name}"\nfallback = "pressure"\n'
+            '\n[plant]\nmisfire_probability = 0.1\n')
     code, summary, err, c = run_cli(tmp_path, capsys, toml, "--cycles", "250")
     h = summary["loop_health"]["cylinder_1"]
     assert code == 0 and summary["closed_loop_effective"] is True
     assert h["loop_state_counts"] == {"pressure_fallback": 100}
-    assert abs(h["ppp_error_deg"]) < 1.0 and h["spark_moved"]  # closed, on the pressure
+    assert abs(h["ppp_error_deg"]) < 0.5 and h["spark_moved"]  # closed, on the pressure
+    fed = c["loop_state"] == "pressure_fallback"
+    misfired = c["misfire"] == 1
+    assert misfired[fed].sum() >= 10
+    assert (c["estimate_status"][fed & misfired] == "misfire").all()
+    assert (c["estimate_status"][fed & ~misfired] == "ok").all()
     assert err == ["ionspark run: warning: ion estimates unusable on cylinder 1: fell back to "
                    "pressure feedback in 100 % of the last 100 cycles"]
     # the same engine with the default policy: the loop holds, and says so
