@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pc_host.analysis import loop_health, read_cycles
-from pc_host.estimators import KullbackRaw, available_estimators, register
+from pc_host.estimators import KullbackRaw
 
 
 def table(n=200, cylinders=(1,), on_from=50, status="ok", misfire=0.0, ppp_true=16.0,
@@ -214,15 +214,22 @@ class DeadIonSensor(KullbackRaw):
         return math.nan, math.nan, False
 
 
-if DeadIonSensor.name not in available_estimators():
-    register(DeadIonSensor)
+@pytest.fixture
+def dead_ion_sensor(monkeypatch):
+    """DeadIonSensor's name, registered for this test only (the registry's list is
+    what the CLI's help shows)."""
+    from pc_host import estimators
+
+    monkeypatch.setitem(estimators._REGISTRY, DeadIonSensor.name, DeadIonSensor)
+    return DeadIonSensor.name
 
 
-def test_fallback_to_pressure_keeps_the_loop_closed_and_is_announced(tmp_path, capsys):
+def test_fallback_to_pressure_keeps_the_loop_closed_and_is_announced(tmp_path, capsys,
+                                                                     dead_ion_sensor):
     """A dead ion sensor, and 10 % of the sparks light nothing: the pressure is fed
     back, except on the misfires (their compression peak at TDC would pull the
     spark 1.6 deg late each)."""
-    name = DeadIonSensor.name
+    name = dead_ion_sensor
     toml = (f'\n[host]\nestimator = "{name}"\nfallback = "pressure"\n'
             '\n[plant]\nmisfire_probability = 0.1\n')
     code, summary, err, c = run_cli(tmp_path, capsys, toml, "--cycles", "250")
