@@ -493,9 +493,12 @@ class RunStatus:
     the process's RSS, deadline misses, missed spark latches and plant
     overruns (totals so far), the host's latency over the interval since the
     last line (from its histogram: p50/p99/max, within one bin), the
-    recorder's open cycles, rows written and late frames, and the frames
-    waiting in each node's receive queue. A last line with ``"end": true``
-    after the loop stopped. For soaks and long hardware-in-the-loop runs."""
+    recorder's open cycles, rows written and late frames, the frames
+    waiting in each node's receive queue, and the host's estimates while the
+    ECU applied corrections over the interval and the share of them usable
+    (a long run whose loop stops closing shows it within one period). A last
+    line with ``"end": true`` after the loop stopped. For soaks and long
+    hardware-in-the-loop runs."""
 
     def __init__(self, path: Path, period_s: float, nodes: dict, buses: dict):
         self.path = path
@@ -503,6 +506,7 @@ class RunStatus:
         self.period_s, self.nodes, self.buses = period_s, nodes, buses
         self.start(time.monotonic())
         self._latency = nodes["host"].latency_ms.snapshot()
+        self._loop = (0, 0)  # the host's (usable, all) estimates with the loop on, so far
 
     def start(self, t0: float) -> None:
         self.t0, self.next = t0, t0 + self.period_s
@@ -522,6 +526,9 @@ class RunStatus:
         plant, ecu, host, rec = (self.nodes[r] for r in ("plant", "ecu", "host", "recorder"))
         counts, bounds = host.latency_ms.since(self._latency)
         self._latency = [a + b for a, b in zip(self._latency, counts, strict=True)]
+        loop = (host.applied_ok, host.applied_estimates)
+        usable, estimates = (a - b for a, b in zip(loop, self._loop, strict=True))
+        self._loop = loop
 
         def ms(x: float) -> float | None:
             return x if math.isfinite(x) else None
@@ -536,6 +543,8 @@ class RunStatus:
             "recorder_open_cycles": len(rec.open_rows), "recorder_rows": rec.written_rows,
             "late_frames": rec.late_frames,
             "rx_backlog": {r: b.queue.qsize() for r, b in self.buses.items()},
+            "loop_on_estimates": estimates,
+            "loop_on_usable_share": usable / estimates if estimates else None,
         }
         if end:
             line["end"] = True

@@ -189,6 +189,13 @@ def test_run_status_lines_add_up_to_the_run(tmp_path):
     assert done == sorted(done)
     assert sum(x["host_latency_ms"]["n"] for x in lines) == summary["nodes"]["host"]["estimates"]
     assert all(x["rss_mb"] > 0 and x["recorder_open_cycles"] <= 65 for x in lines)
+    # the loop's estimates of the intervals add up to the host's closed-loop cycles
+    states = summary["nodes"]["host"]["loop_state"]["cycles"]["cylinder_1"]
+    on = sum(n for state, n in states.items() if state != "open")
+    assert sum(x["loop_on_estimates"] for x in lines) == on == 400 - 70
+    shares = [x["loop_on_usable_share"] for x in lines if x["loop_on_estimates"]]
+    assert shares and all(0.0 <= v <= 1.0 for v in shares)
+    assert all(x["loop_on_usable_share"] is None for x in lines if not x["loop_on_estimates"])
     rec = summary["nodes"]["recorder"]
     assert rec["rows"] == 400 and rec["incomplete_rows"] == rec["late_frames"] == 0
     assert len(rows_of(out / "cycles.csv")) == 400
