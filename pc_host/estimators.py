@@ -22,8 +22,8 @@ Publ. 3 Sec. 4) and whether it found a post flame. Statuses, in the order
 they are tested:
 
 ``failed``         bad input or no estimate (non-finite, outside the buffer).
-``misfire``        windowed charge below ``misfire_frac`` of the expected
-                   charge and not significant against the noise.
+``misfire``        charge from the spark on below ``misfire_frac`` of the
+                   expected charge and not significant against the noise.
 ``no_post_flame``  what was found does not pass :class:`PostFlamePrior`.
 ``poor_fit``       fit below ``fit_min`` (per method: 0.5 for the Kullback
                    moment model, 0.85 for the least-squares fits).
@@ -32,10 +32,35 @@ they are tested:
 The expected charge is ``expected_charge_uadeg`` if given, else the running
 median of the last ``history`` cycles that were not misfires (an estimator
 object is meant to follow one cylinder).
+
+Baseline: an ion-sense circuit has a DC offset that drifts slowly (bias
+current, leakage across the plug's insulator, temperature; a few per cent of
+the post-flame peak). It is subtracted before anything else. Each cycle
+measures it as the mean of the samples before the spark (no ions can exist
+yet) and of the buffer's last ``BASELINE_TAIL`` samples (90 deg after TDC
+the gas has expanded and cooled, and thermal ionisation is gone); the
+baseline used is that measurement smoothed over cycles (exponentially, gain
+``BASELINE_GAIN``), because one cycle's ~20 samples know it to only ~0.15
+uA, which over the ~120 samples of the misfire sum is 15 % of a light-load
+charge, while the offset drifts over seconds. Left in, an offset of 3 % of
+the post-flame peak adds a charge over the samples after the window that
+hides most misfires.
+
+Misfire charge: the signed sum of the current from the spark to the end of
+the buffer, not only after the ignition window. At high speed the window
+(Publ. 2 eq. 1, 35 deg at 6500 rpm) holds the whole flame front, and a cycle
+with a weak post flame then has almost no charge after it, like a misfire.
+Inside the window, the coil's ringing is an oscillation whose signed sum is
+close to zero, and the clipped spike is negative: a misfire still sums to
+nothing, while a flame front adds its charge. On plant cycles at 1000-6500
+rpm and 35-100 kPa, a misfire sums to at most 7 % of the median fired
+charge and 99 % of fired cycles to at least 25 % of it (the charge after the
+window alone: 5 % against 3 % at 6500 rpm, no margin).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import statistics
 from abc import ABC, abstractmethod
@@ -55,9 +80,11 @@ from pc_host.window import DEFAULT_EXTRA_DEG, RINGING_DEG_AT_REF, RINGING_REF_RP
 STATUSES = ("ok", "misfire", "no_post_flame", "poor_fit", "failed")
 OK, MISFIRE, NO_POST_FLAME, POOR_FIT, FAILED = range(len(STATUSES))  # batch status codes
 
-MISFIRE_FRAC = 0.05  # of the expected (median) windowed charge
+MISFIRE_FRAC = 0.12  # of the expected (median) charge from the spark on
 MISFIRE_Z = 3.0  # ... and the charge must exceed this many noise sd's of a sum
 MIN_HISTORY = 5
+BASELINE_TAIL = 10  # samples at the end of the buffer that join the pre-spark ones
+BASELINE_GAIN = 1.0 / 16.0  # per cycle: the offset drifts over seconds, not cycles
 
 
 @dataclass(frozen=True)
@@ -73,18 +100,27 @@ class PostFlamePrior:
     peak comes 1.4-2.1 times as long after it. ``edge_max``: a lone mode (flame
     front inside the ignition window) must rise after the window; if the
     current at the window end is above this fraction of the peak, the mode is
-    what is left of a flame front. ``lone_window_min_deg``: a lone mode is
+    what is left of a flame front, falling from there. (At 6500 rpm the
+    window ends a few degrees before the PPP at full load and cuts the post
+    flame's rising flank: the current there is 70-95 % of the peak, which
+    a bound of 0.6 rejected in nine cycles out of ten.) ``lone_window_min_deg``: a lone mode is
     only taken for a post flame when the ignition window (spark to window end)
     is at least this long: shorter windows cannot hide a flame front, whose
     first peak comes 0.4-0.7 flame-development angles after the spark.
+    ``ppp_min_deg``: the pressure peak of a fired cycle comes after TDC
+    (before it, compression and combustion both raise the pressure), and in
+    the thesis's spark sweep from 35 to 4 deg BTDC no earlier than 7 deg ATDC
+    (Publ. 3 Sec. 5); a mode peaking before this angle is a flame-front peak
+    just after a long ignition window.
     """
 
     snr_min: float = 6.0
     q_min: float = 0.1
     top_sd_deg: tuple[float, float] = (2.5, 8.0)
     delay_ratio_min: float = 2.0
-    edge_max: float = 0.6
+    edge_max: float = 0.97
     lone_window_min_deg: float = 15.0
+    ppp_min_deg: float = 3.0
 
 
 class Estimate(NamedTuple):
@@ -134,11 +170,12 @@ class EstimateBatch(Sequence):
 class Cycle:
     """One cylinder-cycle after the ignition window.
 
-    ``i0``: first sample after theta_end + extra; ``noise_sd_ua``: robust
-    noise sd after the window; ``charge_uadeg``: unclipped sum after the window
-    times the sample spacing (zero-mean noise adds no bias to it);
-    ``windowed`` (computed when first asked for): the current with the
-    ignition phase zeroed and negatives clipped."""
+    ``ion_ua``: the current less its baseline; ``i0``: first sample after
+    theta_end + extra; ``noise_sd_ua``: robust noise sd after the window;
+    ``charge_uadeg``: unclipped sum from the spark on times the sample spacing
+    (zero-mean noise and ringing add no bias to it); ``windowed`` (computed
+    when first asked for): the current with the ignition phase zeroed and
+    negatives clipped."""
 
     theta_deg: np.ndarray
     ion_ua: np.ndarray
@@ -156,44 +193,84 @@ class Cycle:
 
 
 @njit(cache=True)
-def _prepare_row(theta, y, sa, rpm, extra, d, counts):
-    """(i0, noise sd, charge) of one cycle, i0 = -1 for non-finite input or
-    sums that overflow: the
+def _cycle_baseline(theta, y, spark_deg, tail):
+    """Mean of the samples before the spark (up to 1 deg before it) and of
+    the last ``tail`` samples: one cycle's measurement of the offset."""
+    n = theta.shape[0]
+    total, m = 0.0, 0
+    for i in range(n):
+        if theta[i] < spark_deg - 1.0 or i >= n - tail:
+            total += y[i]
+            m += 1
+    return total / m if m else 0.0
+
+
+@njit(cache=True)
+def _track_baseline(state, measured):
+    """The baseline after this cycle's ``measured`` one: ``state`` is
+    (baseline, cycles seen), updated in place; the first cycle sets it."""
+    state[1] += 1.0
+    gain = max(BASELINE_GAIN, 1.0 / state[1])  # a plain mean until 1/gain cycles
+    state[0] += gain * (measured - state[0])
+    return state[0]
+
+
+@njit(cache=True)
+def _prepare_row(theta, y, sa, rpm, extra, floor, d, counts):
+    """(i0, noise sd, raw charge, measured baseline, spark index) of one
+    cycle, i0 = -1 for non-finite input or sums that overflow: i0 is the
     first theta >= theta_end + extra (Publ. 2 eq. 1, as ``np.searchsorted``),
-    ``kb.noise_sd`` from there and ``np.sum(y[i0:]) * step``, the same bits.
-    ``theta`` is finite; ``d`` (three times its length) and ``counts``
+    the noise sd is ``kb.noise_sd`` from there (differences: the baseline
+    cancels), the raw charge the sum of ``y`` from the spark index on times
+    the sample spacing, before the baseline is taken off (:func:`_charge`),
+    each sample clipped at ``floor`` (the bottom of the DAQ's range, where the
+    spike at the spark is clipped: a source that does not clip it, e.g. a
+    file, gives the same charge). ``theta`` is finite; ``d`` (three times its length) and ``counts``
     (``kb.NOISE_BUCKETS``) are scratch."""
     n = theta.shape[0]
     if not (math.isfinite(sa) and math.isfinite(rpm) and rpm > 0.0):
-        return -1, np.nan, np.nan
+        return -1, np.nan, np.nan, np.nan, 0
     finite = True
     for i in range(n):  # branch-free, so it vectorises
         finite &= abs(y[i]) < np.inf
     if not finite:
-        return -1, np.nan, np.nan
+        return -1, np.nan, np.nan, np.nan, 0
+    base = _cycle_baseline(theta, y, -sa, BASELINE_TAIL)
     step = (theta[n - 1] - theta[0]) / (n - 1)
     start = -sa + RINGING_DEG_AT_REF * rpm / RINGING_REF_RPM + extra
     i0 = np.searchsorted(theta, start)
-    sd, charge = kb._noise_sd(y, i0, d, counts), kb.sum_from(y, i0) * step
-    if not (abs(sd) < np.inf and abs(charge) < np.inf):
+    ks = np.searchsorted(theta, -sa)
+    sd = kb._noise_sd(y, i0, d, counts)
+    charge = 0.0
+    for i in range(ks, n):
+        charge += max(y[i], floor)
+    charge *= step
+    if not (abs(sd) < np.inf and abs(charge) < np.inf and abs(base) < np.inf):
         # finite samples whose sums overflow: a charge of inf or NaN would
         # poison the misfire median of every cycle after it
-        return -1, np.nan, np.nan
-    return i0, sd, charge
+        return -1, np.nan, np.nan, np.nan, 0
+    return i0, sd, charge, base, ks
 
 
 @njit(cache=True)
-def _prepare_one(theta, y, sa, rpm, extra):
-    return _prepare_row(theta, y, sa, rpm, extra, np.empty(3 * theta.shape[0]),
+def _charge(raw, baseline, ks, n, step):
+    """The charge from spark index ``ks`` of ``n`` on, less the baseline."""
+    return raw - baseline * (n - ks) * step
+
+
+@njit(cache=True)
+def _prepare_one(theta, y, sa, rpm, extra, floor):
+    return _prepare_row(theta, y, sa, rpm, extra, floor, np.empty(3 * theta.shape[0]),
                         np.empty(kb.NOISE_BUCKETS, dtype=np.int64))
 
 
 @njit(cache=True)
-def _prepare_batch(theta, ion, sa, rpm, extra, i0, sd, charge):
+def _prepare_batch(theta, ion, sa, rpm, extra, floor, i0, sd, charge, base, ks):
     """:func:`_prepare_row` for each row of ``ion``."""
     d, counts = np.empty(3 * theta.shape[0]), np.empty(kb.NOISE_BUCKETS, dtype=np.int64)
     for c in range(ion.shape[0]):
-        i0[c], sd[c], charge[c] = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d, counts)
+        i0[c], sd[c], charge[c], base[c], ks[c] = _prepare_row(theta, ion[c], sa[c], rpm[c],
+                                                               extra, floor, d, counts)
 
 
 @njit(cache=True)
@@ -210,9 +287,10 @@ def _history_sorted(ring, count, head):
 
 @njit(cache=True)
 def _is_misfire(n, k, step, sd, charge, z, frac, fixed, expected, min_history, srt, count):
-    """:meth:`Estimator.is_misfire` of a cycle whose window ends at sample
-    ``k`` of ``n``; the expected charge is ``expected`` if ``fixed``, else the
-    median (``statistics.median``'s) of the ``count`` sorted charges ``srt``."""
+    """:meth:`Estimator.is_misfire` of a cycle whose charge sums the samples
+    from ``k`` of ``n`` on; the expected charge is ``expected`` if ``fixed``,
+    else the median (``statistics.median``'s) of the ``count`` sorted charges
+    ``srt``."""
     bound = z * sd * math.sqrt(max(n - k, 1)) * step
     if fixed:
         x = frac * expected
@@ -253,10 +331,12 @@ def _history_push(q, ring, srt, count, head):
 
 
 @njit(cache=True)
-def _misfire_scan(theta, i0, sd, charge, z, frac, fixed, expected, min_history, ring, count,
-                  head, code):
+def _misfire_scan(theta, i0, ks, sd, charge, base, z, frac, fixed, expected, min_history,
+                  ring, count, head, state, code):
     """The sequential part of :meth:`Estimator.estimate` over a batch: for each
-    row (i0 = -1: bad input) its code, 0 fired, 1 failed, 2 misfire, and the
+    row (i0 = -1: bad input) its code, 0 fired, 1 failed, 2 misfire, the
+    baseline tracked (``state``, see :func:`_track_baseline`; ``base`` and
+    ``charge`` become the baseline used and the charge less it) and the
     charge history updated as the per-cycle calls would. ``ring`` (capacity
     = history) holds ``count`` charges, the oldest at ``head``. Returns
     (count, head)."""
@@ -265,10 +345,15 @@ def _misfire_scan(theta, i0, sd, charge, z, frac, fixed, expected, min_history, 
     srt = _history_sorted(ring, count, head)
     for c in range(i0.shape[0]):
         k = i0[c]
-        if k < 0 or k >= n - 4:
+        if k < 0:
             code[c] = 1
-        elif _is_misfire(n, k, step, sd[c], charge[c], z, frac, fixed, expected, min_history,
-                         srt, count):
+            continue
+        base[c] = _track_baseline(state, base[c])
+        charge[c] = _charge(charge[c], base[c], ks[c], n, step)
+        if k >= n - 4:
+            code[c] = 1
+        elif _is_misfire(n, ks[c], step, sd[c], charge[c], z, frac, fixed, expected,
+                         min_history, srt, count):
             code[c] = 2
         else:
             code[c] = 0
@@ -281,7 +366,8 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min):
     """(status code, PPP, fit) of a fired cycle from the corrected kernel's
     row ``r``: :meth:`KullbackCorrected._estimate` and :meth:`Estimator._status`,
     the same IEEE operations. ``prior``: the :class:`PostFlamePrior` fields
-    as (snr_min, q_min, top_sd lo, top_sd hi, delay_ratio_min, edge_max)."""
+    as (snr_min, q_min, top_sd lo, top_sd hi, delay_ratio_min, edge_max,
+    ppp_min_deg)."""
     ppp, fit = r[0], r[15]
     if not math.isfinite(ppp):  # no admissible split: flame front only
         return NO_POST_FLAME, np.nan, np.nan
@@ -294,7 +380,7 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min):
              and (not lone or r[14] <= prior[5])
              and (lone or not math.isfinite(ff) or ff <= ig
                   or ppp - ig >= prior[4] * (ff - ig)))
-    if not found:
+    if not found or ppp < prior[6]:
         return NO_POST_FLAME, ppp, fit
     if not theta[i0] - 1.0 <= ppp <= theta[theta.shape[0] - 1]:
         return FAILED, np.nan, fit
@@ -304,51 +390,78 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min):
 
 
 @njit(cache=True)
-def _corrected_batch(theta, ion, sa, rpm, extra, uniform, params, prior, lone_min, fit_min, z,
-                     frac, fixed, expected, min_history, ring, count, head, ppp, code, fit):
+def _corrected_batch(theta, ion, sa, rpm, extra, floor, uniform, params, prior, lone_min,
+                     fit_min, z, frac, fixed, expected, min_history, ring, count, head, state,
+                     ppp, code, fit):
     """:meth:`KullbackCorrected.estimate` for each row of ``ion``, in order, in
-    one pass: checks, window, noise, charge, misfire test against the running
+    one pass: checks, window, noise, baseline (``state`` as in
+    :func:`_track_baseline`), charge, misfire test against the running
     history (``ring``, ``count``, ``head`` as in :func:`_misfire_scan`),
     the corrected kernel and the status. Fills ``ppp``, ``code`` (index into
     STATUSES) and ``fit``; returns (count, head)."""
     n = theta.shape[0]
     step = (theta[n - 1] - theta[0]) / (n - 1)
-    d, w = np.empty(3 * n), np.empty(n)
+    d, w, yc = np.empty(3 * n), np.empty(n), np.empty(n)
     counts = np.empty(kb.NOISE_BUCKETS, dtype=np.int64)
     trace, tmp, out = np.empty((6, n)), np.empty(8), np.empty(kb.N_CORR)
     srt = _history_sorted(ring, count, head)
     for c in range(ion.shape[0]):
-        k, sd, charge = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, d, counts)
-        if k < 0 or k >= n - 4:
+        k, sd, raw, measured, ks = _prepare_row(theta, ion[c], sa[c], rpm[c], extra, floor, d,
+                                                counts)
+        if k < 0:
             code[c], ppp[c], fit[c] = FAILED, np.nan, np.nan
             continue
-        if _is_misfire(n, k, step, sd, charge, z, frac, fixed, expected, min_history, srt,
+        base = _track_baseline(state, measured)
+        charge = _charge(raw, base, ks, n, step)
+        if k >= n - 4:
+            code[c], ppp[c], fit[c] = FAILED, np.nan, np.nan
+            continue
+        if _is_misfire(n, ks, step, sd, charge, z, frac, fixed, expected, min_history, srt,
                        count):
             code[c], ppp[c], fit[c] = MISFIRE, np.nan, np.nan
             continue
         count, head = _history_push(charge, ring, srt, count, head)
+        for i in range(n):
+            yc[i] = ion[c, i] - base
         lone_ok = theta[min(k, n - 1)] + sa[c] >= lone_min
-        kb.kullback_corrected_kernel(theta, ion[c], k, sd, lone_ok, params, uniform, w, trace,
-                                     tmp, out)
+        kb.kullback_corrected_kernel(theta, yc, k, sd, lone_ok, params, uniform, w, trace, tmp,
+                                     out)
         code[c], ppp[c], fit[c] = _corrected_status(theta, k, sa[c], out, params[0], prior,
                                                     fit_min)
     return count, head
 
 
+@functools.cache
+def daq_floor_ua() -> float:
+    """The bottom of the ion channel's range (uA), from the DBC's buffer scaling:
+    the DAQ clips the reversed-polarity spike at the spark there."""
+    from dbc.contract import load_contract
+
+    return float(load_contract(None).scaling("ion")[1])
+
+
 def prepare(theta_deg, ion_ua, spark_advance_deg: float, rpm: float,
-            extra_deg: float = DEFAULT_EXTRA_DEG) -> Cycle:
+            extra_deg: float = DEFAULT_EXTRA_DEG, baseline: np.ndarray | None = None,
+            floor_ua: float | None = None) -> Cycle:
+    """One cycle checked, its window found and its baseline taken off:
+    ``baseline`` is the tracking state of :func:`_track_baseline` (updated),
+    None for this cycle's own measurement alone; ``floor_ua`` the bottom of
+    the DAQ's range (default: the DBC's, :func:`daq_floor_ua`)."""
     theta = np.ascontiguousarray(theta_deg, dtype=float)
     ion = np.ascontiguousarray(ion_ua, dtype=float)
     if theta.ndim != 1 or theta.shape != ion.shape or theta.size < 8:
         raise ValueError(f"theta {theta.shape} and ion {ion.shape}: need equal 1-D shapes")
     if not np.isfinite(theta).all():
         raise ValueError("non-finite input")
-    i0, sd, charge = _prepare_one(theta, ion, float(spark_advance_deg), float(rpm),
-                                  float(extra_deg))
+    floor = daq_floor_ua() if floor_ua is None else float(floor_ua)
+    i0, sd, raw, measured, ks = _prepare_one(theta, ion, float(spark_advance_deg), float(rpm),
+                                             float(extra_deg), floor)
     if i0 < 0:
         raise ValueError("non-finite input")
-    return Cycle(theta, ion, i0, sd, charge, float(spark_advance_deg), float(rpm),
-                 float(extra_deg))
+    base = _track_baseline(np.zeros(2) if baseline is None else baseline, measured)
+    step = float(theta[-1] - theta[0]) / (theta.size - 1)
+    return Cycle(theta, ion - base, i0, sd, float(_charge(raw, base, ks, theta.size, step)),
+                 float(spark_advance_deg), float(rpm), float(extra_deg))
 
 
 class Estimator(ABC):
@@ -360,18 +473,27 @@ class Estimator(ABC):
     def __init__(self, *, expected_charge_uadeg: float | None = None, history: int = 32,
                  misfire_frac: float = MISFIRE_FRAC, misfire_z: float = MISFIRE_Z,
                  prior: PostFlamePrior | None = None, fit_min: float | None = None,
-                 extra_deg: float = DEFAULT_EXTRA_DEG) -> None:
+                 extra_deg: float = DEFAULT_EXTRA_DEG, floor_ua: float | None = None) -> None:
         self.expected_charge_uadeg = expected_charge_uadeg
+        self.floor_ua = daq_floor_ua() if floor_ua is None else float(floor_ua)
         self.misfire_frac = misfire_frac
         self.misfire_z = misfire_z
         self.prior = prior or PostFlamePrior()
         self.fit_min = self.default_fit_min if fit_min is None else fit_min
         self.extra_deg = extra_deg
         self._charges: deque[float] = deque(maxlen=history)
+        self._baseline = np.zeros(2)  # the tracked offset (uA) and the cycles behind it
 
     def reset(self) -> None:
-        """Forget the charge history (new cylinder, new operating point)."""
+        """Forget the charge history and the baseline (new cylinder, new
+        operating point)."""
         self._charges.clear()
+        self._baseline[:] = 0.0
+
+    @property
+    def baseline_ua(self) -> float:
+        """The ion-sense offset the estimator currently takes off (uA)."""
+        return float(self._baseline[0])
 
     def expected_charge(self) -> float | None:
         if self.expected_charge_uadeg is not None:
@@ -383,7 +505,7 @@ class Estimator(ABC):
     def is_misfire(self, cyc: Cycle) -> bool:
         """Charge below both a fraction of the expected charge and a noise bound."""
         th = cyc.theta_deg
-        n = th.size - cyc.i0
+        n = th.size - int(np.searchsorted(th, -cyc.spark_advance_deg))
         step = float(th[-1] - th[0]) / (th.size - 1)
         noise_bound = self.misfire_z * cyc.noise_sd_ua * math.sqrt(max(n, 1)) * step
         expected = self.expected_charge()
@@ -393,7 +515,8 @@ class Estimator(ABC):
 
     def estimate(self, theta_deg, ion_ua, spark_advance_deg: float, rpm: float) -> Estimate:
         try:
-            cyc = prepare(theta_deg, ion_ua, spark_advance_deg, rpm, self.extra_deg)
+            cyc = prepare(theta_deg, ion_ua, spark_advance_deg, rpm, self.extra_deg,
+                          self._baseline, self.floor_ua)
         except ValueError:
             return Estimate(math.nan, "failed", math.nan)
         if cyc.i0 >= cyc.theta_deg.size - 4:
@@ -409,7 +532,7 @@ class Estimator(ABC):
 
     def _status(self, cyc: Cycle, ppp: float, fit: float, post_flame: bool) -> Estimate:
         th = cyc.theta_deg
-        if not post_flame:  # a current, but no post flame in it
+        if not post_flame or ppp < self.prior.ppp_min_deg:  # a current, but no post flame
             return Estimate(ppp, "no_post_flame", fit)
         if not (math.isfinite(ppp) and th[cyc.i0] - 1.0 <= ppp <= th[-1]):
             return Estimate(math.nan, "failed", fit)
@@ -442,12 +565,12 @@ class Estimator(ABC):
         """(PPP, status code, fit) per row of a checked batch, the charge
         history advanced."""
         rows = ion.shape[0]
-        i0, sd, pre = self._prepare_rows(theta, ion, sa, rpm)
+        i0, sd, pre, charge, corrected = self._prepare_rows(theta, ion, sa, rpm)
         fired = np.flatnonzero(pre == 0)
         ppp, fit = np.full(rows, math.nan), np.full(rows, math.nan)
         code = np.where(pre == 1, FAILED, MISFIRE).astype(np.int8)
-        ppp[fired], code[fired], fit[fired] = self._estimate_rows(theta, ion, sa, rpm, i0, sd,
-                                                                  fired)
+        ppp[fired], code[fired], fit[fired] = self._estimate_rows(theta, corrected, sa, rpm, i0,
+                                                                  sd, charge, fired)
         return ppp, code, fit
 
     def _history_ring(self, rows: int) -> tuple[np.ndarray, int]:
@@ -473,32 +596,32 @@ class Estimator(ABC):
                 float(self.expected_charge_uadeg) if fixed else 0.0, MIN_HISTORY)
 
     def _prepare_rows(self, theta: np.ndarray, ion: np.ndarray, sa: np.ndarray,
-                      rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(i0, noise sd, code) per row, code 0 fired, 1 failed, 2 misfire, and
-        the charge history advanced over the fired rows, in order."""
+                      rpm: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(i0, noise sd, code, charge, current less baseline) per row, code 0
+        fired, 1 failed, 2 misfire, and the charge history advanced over the
+        fired rows, in order."""
         rows = ion.shape[0]
-        i0 = np.empty(rows, dtype=np.int64)
-        sd, charge = np.empty(rows), np.empty(rows)
-        _prepare_batch(theta, ion, sa, rpm, float(self.extra_deg), i0, sd, charge)
+        i0, ks = np.empty(rows, dtype=np.int64), np.empty(rows, dtype=np.int64)
+        sd, charge, base = np.empty(rows), np.empty(rows), np.empty(rows)
+        _prepare_batch(theta, ion, sa, rpm, float(self.extra_deg), self.floor_ua, i0, sd, charge,
+                       base, ks)
         ring, count = self._history_ring(rows)
         code = np.empty(rows, dtype=np.int8)
-        count, head = _misfire_scan(theta, i0, sd, charge, *self._misfire_args(), ring, count,
-                                    0, code)
+        count, head = _misfire_scan(theta, i0, ks, sd, charge, base, *self._misfire_args(),
+                                    ring, count, 0, self._baseline, code)
         self._set_history(ring, count, head)
-        return i0, sd, code
+        return i0, sd, code, charge, ion - np.where(code == 1, 0.0, base)[:, None]
 
     def _estimate_rows(self, theta: np.ndarray, ion: np.ndarray, sa: np.ndarray,
-                       rpm: np.ndarray, i0: np.ndarray, sd: np.ndarray,
+                       rpm: np.ndarray, i0: np.ndarray, sd: np.ndarray, charge: np.ndarray,
                        rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(PPP, index into STATUSES, fit) of the fired ``rows`` (after the
-        misfire test); by default :meth:`_estimate` and the status logic one
-        row at a time."""
+        misfire test) of ``ion`` (less its baseline); by default
+        :meth:`_estimate` and the status logic one row at a time."""
         out = []
-        step = float(theta[-1] - theta[0]) / (theta.size - 1)
         for k in rows.tolist():
-            cyc = Cycle(theta, ion[k], int(i0[k]), float(sd[k]),
-                        float(np.sum(ion[k, i0[k]:])) * step, float(sa[k]), float(rpm[k]),
-                        float(self.extra_deg))
+            cyc = Cycle(theta, ion[k], int(i0[k]), float(sd[k]), float(charge[k]), float(sa[k]),
+                        float(rpm[k]), float(self.extra_deg))
             try:
                 ppp, fit, post_flame = self._estimate(cyc)
             except (ValueError, FloatingPointError, np.linalg.LinAlgError):
@@ -620,13 +743,14 @@ class KullbackCorrected(Estimator):
         rows = ion.shape[0]
         pr = self.prior
         prior = np.array([pr.snr_min, pr.q_min, pr.top_sd_deg[0], pr.top_sd_deg[1],
-                          pr.delay_ratio_min, pr.edge_max], dtype=float)
+                          pr.delay_ratio_min, pr.edge_max, pr.ppp_min_deg], dtype=float)
         ring, count = self._history_ring(rows)
         ppp, code, fit = np.empty(rows), np.empty(rows, dtype=np.int8), np.empty(rows)
         count, head = _corrected_batch(
-            theta, ion, sa, rpm, float(self.extra_deg), kb.is_uniform(theta), self.params,
+            theta, ion, sa, rpm, float(self.extra_deg), self.floor_ua, kb.is_uniform(theta),
+            self.params,
             prior, float(pr.lone_window_min_deg), float(self.fit_min), *self._misfire_args(),
-            ring, count, 0, ppp, code, fit)
+            ring, count, 0, self._baseline, ppp, code, fit)
         self._set_history(ring, count, head)
         return ppp, code, fit
 
