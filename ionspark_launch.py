@@ -87,6 +87,8 @@ def load(args: argparse.Namespace):
     overrides = {"cycles": args.cycles, "seed": args.seed, "pace": args.pace,
                  "testcell.rpm": args.rpm, "host.controller": args.controller,
                  "host.gain": args.gain, "plant.cylinders": args.cylinders,
+                 "plant.firing_order": args.firing_order,
+                 "plant.pressure_cylinders": args.pressure_cylinders,
                  "host.trim_calibration": getattr(args, "trim_calibration", None)}
     try:
         sc = load_scenario(name, section_types(), overrides, reserved=RESERVED)
@@ -105,6 +107,12 @@ def load(args: argparse.Namespace):
         except ValueError as exc:
             raise UsageError(f"scenario {sc.name}: timeline step at cycle "
                              f"{sc.timeline[i].cycle}: {exc}") from None
+    states = [cell] + [state for _, state in states_after_steps(cell, sc.timeline)]
+    if plant.pressure_sensed() != plant.monitored_cylinders() and (
+            sc.sections["host"].feedback == "pressure"
+            or any(state.feedback == "pressure" for state in states)):
+        raise UsageError(f"scenario {sc.name}: pressure feedback needs the pressure of every "
+                         f"cylinder, not pressure_cylinders = {plant.pressure_cylinders!r}")
     return sc, {**sc.sections, "plant": plant}
 
 
@@ -205,6 +213,38 @@ def _socketcan_problem(channel: str, fd: bool) -> str | None:
         return (f"{channel} has MTU {mtu}, CAN FD needs {CANFD_MTU} (sudo ip link set {channel}"
                 f" down && sudo ip link set {channel} mtu {CANFD_MTU} up), or run with --classic")
     return None
+
+
+def known_bitrates(cfg: dict) -> tuple[int, int | None] | None:
+    """(nominal, data) bit rates of the bus ``cfg`` opens where they are known: given
+    (command line, python-can's configuration) or, on a SocketCAN CAN interface, the
+    kernel's. None on the virtual bus and vcan, which have no bit timing."""
+    if cfg["interface"] == "virtual":
+        return None
+    if cfg.get("bitrate"):
+        return int(cfg["bitrate"]), cfg.get("data_bitrate")
+    if cfg["interface"] == "socketcan":
+        from dbc.bus_capacity import socketcan_bitrates
+
+        return socketcan_bitrates(cfg.get("channel", DEFAULT_CHANNEL))
+    return None
+
+
+def check_bus_capacity(sc, configs: dict, cfg: dict, classic: bool) -> None:
+    """A real-time run on a bus of known bit rates that cannot carry its schedule at the
+    scenario's top speed is refused in one line saying what would carry it."""
+    rates = known_bitrates(cfg) if sc.pace == "realtime" else None
+    if rates is None or (not classic and rates[1] is None):
+        return
+    from dbc.bus_capacity import verdict
+    from pc_host.scenario import states_after_steps
+
+    plant = configs["plant"]
+    rpm = max([sc.testcell.rpm] + [s.rpm for _, s in states_after_steps(sc.testcell,
+                                                                         sc.timeline)])
+    problem = verdict(rpm, plant.cylinders, len(plant.pressure_sensed()), classic, *rates)
+    if problem:
+        raise UsageError(problem)
 
 
 def _describe(cfg: dict) -> str:
@@ -603,7 +643,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     if gateway is not None and gateway.error is not None:
         errors["gateway"] = repr(gateway.error)
     nodes["recorder"].write()
-    recording = account_recordings(out_dir, [out_dir], plant.published, plant.cfg.cylinders)
+    recording = account_recordings(out_dir, [out_dir], plant.published, tuple(plant.monitored))
     summary = summarise(sc, {r: runners[r].summary() for r in ROLES}, wall, errors,
                         complete=plant.finished and not errors and recording["complete"],
                         gateway=counts)
@@ -638,7 +678,8 @@ def node_argv(role: str, args: argparse.Namespace, out_dir: Path) -> list[str]:
     """The command line that runs ``role`` alone with the run's settings."""
     argv = [sys.executable, "-m", "ionspark", COMMANDS[role], "--out", str(out_dir)]
     for flag in ("scenario", "interface", "channel", "pace", "cycles", "rpm", "seed",
-                 "controller", "gain", "cylinders", "bitrate", "data_bitrate"):
+                 "controller", "gain", "cylinders", "firing_order", "pressure_cylinders",
+                 "bitrate", "data_bitrate"):
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag.replace('_', '-')}", str(value)]
@@ -1034,7 +1075,7 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     recording = account_recordings(
         out_dir, [i.out_dir for i in nodes.starts["recorder"]] or [out_dir],
         summaries.get("plant", {}).get("cylinder_cycles", done),
-        sc.sections["plant"].cylinders)
+        sc.sections["plant"].monitored_cylinders())
     complete = (not errors and summaries.get("plant", {}).get("finished", False)
                 and recording["complete"])
     summary = summarise(sc, summaries, wall, errors, complete)
@@ -1172,7 +1213,7 @@ def losses(summaries: dict, gateway: dict | None = None) -> tuple[int | None, in
 
 
 def account_recordings(out_dir: Path, folders: list[Path], published: int,
-                       cylinders: int) -> dict:
+                       cylinders: tuple[int, ...]) -> dict:
     """``DIR/cycles.csv`` with a row for every cylinder-cycle the plant ran, and what
     the recordings lack (summary.json's ``recording``).
 
@@ -1180,9 +1221,9 @@ def account_recordings(out_dir: Path, folders: list[Path], published: int,
     restarted one's ``DIR/recorder.<n>``). A killed recorder's log is salvaged up to
     its last whole line and its table rebuilt from it (:mod:`pc_host.recording`);
     the tables are merged with an empty row for each of the plant's first
-    ``published`` cylinder-cycles that no recorder heard."""
+    ``published`` cylinder-cycles that no recorder heard (``cylinders``: the
+    engine's, in the order they fire)."""
     from pc_host import recording
-    from plant.params import SAAB_23
 
     segments, tables, rewrite = [], [], len(folders) > 1
     for folder in folders:
@@ -1195,8 +1236,8 @@ def account_recordings(out_dir: Path, folders: list[Path], published: int,
                          "log": (folder / recording.LOG).exists(), "log_salvaged": salvaged,
                          "table_from": source or None, "rows": len(rows),
                          "cycles": [min(cycles), max(cycles)] if cycles else None})
-    order = SAAB_23.firing_order[:cylinders]
-    expected = [(i // cylinders, order[i % cylinders]) for i in range(published)]
+    n = len(cylinders)
+    expected = [(i // n, cylinders[i % n]) for i in range(published)]
     rows = recording.merge_tables(tables, expected)
     if out_dir.is_dir() and (rewrite or len(rows) != len(tables[0])):
         recording.write_table(out_dir / recording.TABLE, rows)
@@ -1299,7 +1340,12 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--scenario", help="shipped scenario name or a .toml file "
                                       "(default: water-injection)")
     g.add_argument("--pace", choices=["lockstep", "realtime"], help="override the scenario's")
-    g.add_argument("--cylinders", type=int, help="monitored cylinders 1-4")
+    g.add_argument("--cylinders", type=int, metavar="1-8",
+                   help="an engine of N SAAB cylinders, all monitored (override)")
+    g.add_argument("--firing-order", metavar="1-3-4-2",
+                   help="firing order (override; default: the usual one for the count)")
+    g.add_argument("--pressure-cylinders", metavar="all|1,5",
+                   help="cylinders with the validation pressure sensor (override; default all)")
     g.add_argument("--cycles", type=positive_int, help="engine cycles (override)")
     g.add_argument("--rpm", type=finite_float, help="engine speed (override)")
     g.add_argument("--controller", help="host controller (override), e.g. thesis")
@@ -1319,6 +1365,7 @@ def cmd_run(args: argparse.Namespace):
         (out_dir / stale).unlink(missing_ok=True)  # never leave an old result looking new
     timeout = args.timeout or max(120.0, 0.05 * sc.cycles * configs["plant"].cylinders)
     cfg = bus_config(args)
+    check_bus_capacity(sc, configs, cfg, args.classic)  # before anything starts
     virtual = cfg["interface"] == "virtual"
     spawn = "threads" if virtual else (getattr(args, "spawn", None)
                                        or default_spawn(cfg["interface"]))
@@ -1412,6 +1459,8 @@ def cmd_node(args: argparse.Namespace):
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)
     cfg = bus_config(args)
+    if role == "plant":  # the node whose schedule fills the bus
+        check_bus_capacity(sc, configs, cfg, args.classic)
     bus = open_bus(args, cfg)  # before the node: a bad interface fails at once, in one line
     try:
         peers = tuple(PEER_NAMES[r] for r in ROLES if r != "plant") if args.wait_peers else ()
@@ -1476,21 +1525,27 @@ def cmd_busload(args: argparse.Namespace):
     kwargs = {"classic": args.classic, "bitrate": args.bitrate or 500_000,
               "data_bitrate": args.data_bitrate or 2_000_000}
     one_bus = args.classic or args.bitrate or args.data_bitrate
-    if args.rpm is None and args.cylinders is None and not args.json and not one_bus:
-        print(busload_report())  # the README's table: FD and classic, 1 and 4 cylinders
+    plain = args.pressure_cylinders is None
+    if args.rpm is None and args.cylinders is None and not args.json and not one_bus and plain:
+        print(busload_report())  # the README's table: FD and classic, 1, 4, 6 and 8 cylinders
         return None
     if args.classic and args.data_bitrate:
         raise UsageError("--data-bitrate is for CAN FD; a classic bus has one bit rate")
     label = ("classic " if args.classic else "FD ") + f"{kwargs['bitrate'] / 1e3:g}k" + (
         "" if args.classic else f"/{kwargs['data_bitrate'] / 1e6:g}M")
     bus = [(label, args.classic, kwargs["bitrate"], kwargs["data_bitrate"])]
+    cylinders = (1, 4, 6, 8) if args.cylinders is None else (args.cylinders,)
+    pressure = args.pressure_cylinders
+    if pressure is not None and not 0 <= pressure <= min(cylinders):
+        raise UsageError(f"--pressure-cylinders must be within 0..{min(cylinders)} "
+                         f"(the cylinders), not {pressure}")
     if not args.json:  # the table's speeds and cylinders where not given
         rpms = (1000, 3000, 6000) if args.rpm is None else (args.rpm,)
-        cylinders = (1, 4) if args.cylinders is None else (args.cylinders,)
-        print(busload_report(rpms, cylinders, bus))
+        print(busload_report(rpms, cylinders, bus, pressure_cylinders=pressure))
         return None
     return bus_load(6000.0 if args.rpm is None else args.rpm,
-                    4 if args.cylinders is None else args.cylinders, **kwargs)
+                    4 if args.cylinders is None else args.cylinders, **kwargs,
+                    pressure_cylinders=pressure)
 
 
 def _presets() -> list[str]:
@@ -1570,8 +1625,10 @@ def register(sub) -> None:
         p.set_defaults(handler=cmd_node, wait_peers=True, json=False)
     p = sub.add_parser("busload", help="CAN bus load of the per-cycle schedule, from the DBC")
     p.add_argument("--rpm", type=positive_float, help="engine speed (default: a table)")
-    p.add_argument("--cylinders", type=int, choices=range(1, 5), metavar="1-4",
-                   help="monitored cylinders (default: a table)")
+    p.add_argument("--cylinders", type=int, choices=range(1, 9), metavar="1-8",
+                   help="cylinders (default: a table)")
+    p.add_argument("--pressure-cylinders", type=int, metavar="N",
+                   help="of them, how many publish the pressure buffer (default: all)")
     p.add_argument("--classic", action="store_true", help="classic CAN (default: CAN FD)")
     p.add_argument("--bitrate", type=positive_int, help="nominal bit rate, bit/s (500000)")
     p.add_argument("--data-bitrate", type=positive_int,

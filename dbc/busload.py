@@ -2,8 +2,10 @@
 
 Schedule: per combustion of each cylinder (rpm/120 combustions/s per
 cylinder for a 4-stroke engine) every message with ``SendTrigger =
-Combustion`` is sent once, multiplexed buffers once per segment; messages
-with a ``GenMsgCycleTime`` are sent at that period.
+Combustion`` is sent once, multiplexed buffers once per segment (the
+pressure buffer and its check frame only for the cylinders with the
+validation pressure sensor); messages with a ``GenMsgCycleTime`` are sent at
+that period.
 
 Frame lengths, 11-bit identifiers, worst-case bit stuffing:
 
@@ -81,6 +83,11 @@ def _frames_per_combustion(message: Message, contract: Contract) -> int:
     return spec.n_segments if spec is not None else 1
 
 
+def _pressure_only(message: Message) -> bool:
+    """Sent only for the cylinders with a pressure sensor (the buffer, its check)."""
+    return message.name.startswith("PressureBuffer")
+
+
 def bus_load(
     rpm: float,
     cylinders: int,
@@ -89,8 +96,10 @@ def bus_load(
     data_bitrate: float = 2_000_000,
     *,
     worst_case: bool = True,
+    pressure_cylinders: int | None = None,
 ) -> dict:
-    """Bus load of the full schedule at ``rpm`` with ``cylinders`` monitored cylinders.
+    """Bus load of the full schedule at ``rpm`` with ``cylinders`` monitored cylinders,
+    ``pressure_cylinders`` of them (default: all) publishing the pressure buffer.
 
     Returns a dict: ``load`` (fraction of bus time, > 1 means the schedule does
     not fit), ``frames_per_s``, ``bits_per_s`` (``nominal``, ``data``),
@@ -99,18 +108,22 @@ def bus_load(
     ``bits_data`` (per frame), ``frame_time_s`` and ``load``.
     """
     contract = load_contract(classic)
+    sensed = cylinders if pressure_cylinders is None else pressure_cylinders
+    if not 0 <= sensed <= cylinders:
+        raise ValueError(f"pressure_cylinders must be within 0..{cylinders}, not {sensed}")
     combustions = rpm / 120.0 * cylinders
     per_message: dict[str, dict[str, float]] = {}
     fixed_load = 0.0  # cyclic part
-    per_combustion_time = 0.0
+    per_rpm = 0.0  # bus time per second per rpm of the per-combustion part
     for m in contract.db.messages:
         trigger = contract.attribute(m, "SendTrigger")
         period_ms = m.cycle_time or 0
         nominal, data, t = frame_time(m, contract, bitrate, data_bitrate, worst_case)
         if trigger == "Combustion":
             n = _frames_per_combustion(m, contract)
-            fps = combustions * n
-            per_combustion_time += n * t
+            senders = sensed if _pressure_only(m) else cylinders
+            fps = rpm / 120.0 * senders * n
+            per_rpm += n * t * senders / 120.0
         elif period_ms > 0:
             fps = 1000.0 / period_ms
             fixed_load += fps * t
@@ -124,10 +137,10 @@ def bus_load(
             "load": fps * t,
         }
     load = sum(v["load"] for v in per_message.values())
-    per_rpm = per_combustion_time * cylinders / 120.0
     return {
         "rpm": rpm,
         "cylinders": cylinders,
+        "pressure_cylinders": sensed,
         "classic": classic,
         "bitrate": bitrate,
         "data_bitrate": None if classic else data_bitrate,
@@ -154,13 +167,15 @@ DEFAULT_BUSES: tuple[tuple[str, bool, int, int], ...] = (
 
 def busload_report(
     rpms: Sequence[float] = (1000, 3000, 6000),
-    cylinders: Sequence[int] = (1, 4),
+    cylinders: Sequence[int] = (1, 4, 6, 8),
     buses: Sequence[tuple[str, bool, int, int]] = DEFAULT_BUSES,
     *,
     worst_case: bool = True,
     detail: bool = False,
+    pressure_cylinders: int | None = None,
 ) -> str:
-    """Plain-text table of :func:`bus_load` over buses x cylinders x rpm.
+    """Plain-text table of :func:`bus_load` over buses x cylinders x rpm
+    (``pressure_cylinders``: how many publish the pressure buffer, default all).
 
     ``detail`` appends the per-message breakdown of each bus at the highest
     rpm and cylinder count.
@@ -173,7 +188,8 @@ def busload_report(
     for label, classic, br, dbr in buses:
         for cyl in cylinders:
             for rpm in rpms:
-                r = bus_load(rpm, cyl, classic, br, dbr, worst_case=worst_case)
+                r = bus_load(rpm, cyl, classic, br, dbr, worst_case=worst_case,
+                             pressure_cylinders=pressure_cylinders)
                 lines.append(
                     f"{label:<13} {cyl:>3} {rpm:>6.0f} {r['combustions_per_s']:>7.1f} "
                     f"{r['frames_per_s']:>9.0f} {r['bits_per_s']['nominal'] / 1e3:>10.1f} "
@@ -184,7 +200,8 @@ def busload_report(
     lines.append(f"({stuffing} bit stuffing; load > 100 % means the schedule does not fit)")
     if detail:
         for label, classic, br, dbr in buses:
-            r = bus_load(max(rpms), max(cylinders), classic, br, dbr, worst_case=worst_case)
+            r = bus_load(max(rpms), max(cylinders), classic, br, dbr, worst_case=worst_case,
+                         pressure_cylinders=pressure_cylinders)
             lines += ["", f"{label}, {max(cylinders)} cyl, {max(rpms):.0f} rpm:"]
             lines.append(
                 f"  {'message':<22} {'frames/s':>9} {'bits':>9} {'us/frame':>9} {'load %':>7}"

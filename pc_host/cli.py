@@ -52,10 +52,12 @@ def make_example(args: argparse.Namespace) -> dict:
     for key, default in EXAMPLE.items():
         if getattr(args, key) is None:
             setattr(args, key, default)
-    if not (1 <= args.cycles <= MAX_EXAMPLE_ROWS and 1 <= args.cylinders <= 4
+    from plant.params import MAX_CYLINDERS
+
+    if not (1 <= args.cycles <= MAX_EXAMPLE_ROWS and 1 <= args.cylinders <= MAX_CYLINDERS
             and args.misfire_every >= 0):
-        raise UsageError(f"--cycles must be within 1..{MAX_EXAMPLE_ROWS}, --cylinders 1..4, "
-                         f"--misfire-every >= 0")
+        raise UsageError(f"--cycles must be within 1..{MAX_EXAMPLE_ROWS}, --cylinders "
+                         f"1..{MAX_CYLINDERS}, --misfire-every >= 0")
     rpm = EXAMPLE_POINT[0] if args.rpm is None else args.rpm
     map_kpa = EXAMPLE_POINT[1] if args.map_kpa is None else args.map_kpa
     per_point = math.ceil(args.cycles / len(ev.SPARK_ADVANCES))

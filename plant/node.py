@@ -1,10 +1,13 @@
 """The plant node: the engine on its dynamometer plus the crank-synchronous DAQ.
 
-For each combustion event of each monitored cylinder (firing order 1-3-4-2):
+The engine has N cylinders (1-8, each the SAAB 2.3 l cylinder, firing every
+720/N deg in the configured firing order: :func:`plant.params.engine_of`), all
+monitored. For each combustion event of each cylinder:
 
 1. ``EngineState`` (cylinder, cycle, speed, manifold pressure): the crank
    trigger, 270 deg before the cylinder's TDC (the ECU's spark calculation
-   for the next firing, 1.5 firing intervals ahead). The ECU answers with
+   for that firing; on four cylinders 1.5 firing intervals ahead, on eight
+   three, so several combustions are in flight at once). The ECU answers with
    ``EcuSpark``.
 2. The spark of that cycle is latched 60 deg before TDC; none means no spark,
    a misfire (motored pressure, no ions), as on a real engine.
@@ -32,7 +35,7 @@ from dbc import extend_next_cycle, segment_buffer
 from dbc.runtime import NodeBase, Timers
 from plant.engine import EngineConfig, check_inputs, run_cycle
 from plant.measurement import measure_cycle
-from plant.params import SAAB_23
+from plant.params import EngineGeometry, engine_of, parse_firing_order
 
 # Wide enough that a real-time ECU in a busy process (GIL hand-over up to
 # 5 ms) still answers before the latch at 6000 rpm (210 deg = 5.8 ms), and
@@ -45,8 +48,9 @@ PUBLISH_ATDC_DEG = 94.0
 STEP_ANGLES_DEG = {"request": -REQUEST_BTDC_DEG, "latch": -LATCH_BTDC_DEG,
                    "publish": PUBLISH_ATDC_DEG}
 #: Cylinder-to-cylinder pattern of burn-rate and heat-transfer deviations
-#: (scaled by ``cylinder_spread``): cylinder 1 and 4 slower, 2 and 3 faster.
-CYLINDER_PATTERN = {1: 1.0, 2: -0.6, 3: -1.0, 4: 0.6}
+#: (scaled by ``cylinder_spread``): cylinder 1 and 4 slower, 2 and 3 faster; 5-8
+#: (larger engines) the same spread again, summing to 0 over 4, 6 and 8 cylinders.
+CYLINDER_PATTERN = {1: 1.0, 2: -0.6, 3: -1.0, 4: 0.6, 5: 0.8, 6: -0.8, 7: -0.3, 8: 0.3}
 _ENGINE_CACHE_SIZE = 64  # (cylinder, rpm, map, water) conditions kept
 
 
@@ -55,7 +59,12 @@ class PlantNodeConfig:
     """Settings of the plant node (the ``[plant]`` section of a scenario)."""
 
     preset: str = "saab"
-    cylinders: int = 1
+    cylinders: int = 1  # an engine of this many SAAB cylinders (1-8), all monitored
+    firing_order: str = ""  # e.g. "1-5-3-6-2-4"; "" is the usual order of the count
+    # cylinders with the validation pressure sensor ("all", or e.g. "1" as in the
+    # thesis's lab, Publ. 2 Sec. 2.4: only cylinder one had one): the others publish
+    # no PressureBuffer, which is half the bus load of many cylinders at high speed
+    pressure_cylinders: str = "all"
     cycles: int = 200
     rpm: float = 1500.0
     map_kpa: float = 55.0
@@ -73,14 +82,38 @@ class PlantNodeConfig:
     max_lateness_s: float = 0.002  # real time: later than this is an overrun
     heartbeat_period_s: float = 0.1
 
+    def geometry(self) -> EngineGeometry:
+        """The engine: ``cylinders`` SAAB cylinders in ``firing_order``
+        (:class:`plant.params.FiringOrderError` if that is not a permutation of them)."""
+        order = parse_firing_order(self.firing_order) if self.firing_order else None
+        return engine_of(self.cylinders, order)
+
     def monitored_cylinders(self) -> tuple[int, ...]:
-        """The cylinders the plant simulates and publishes (the first ``cylinders``
-        of the firing order): every node rejects frames about any other."""
-        return tuple(SAAB_23.firing_order[: self.cylinders])
+        """The cylinders the plant simulates and publishes, in firing order: all of
+        the engine's. Every node rejects frames about any other."""
+        return self.geometry().firing_order
+
+    def pressure_sensed(self) -> tuple[int, ...]:
+        """The cylinders that publish a ``PressureBuffer``, in firing order."""
+        order = self.geometry().firing_order
+        if self.pressure_cylinders.strip() == "all":
+            return order
+        try:
+            chosen = {int(c) for c in self.pressure_cylinders.split(",") if c.strip()}
+        except ValueError:
+            raise ValueError(f"plant: pressure_cylinders {self.pressure_cylinders!r} is not "
+                             f"'all' or cylinder numbers joined by ',' (e.g. 1 or 1,5)") from None
+        if not chosen or not chosen <= set(order):
+            raise ValueError(f"plant: pressure_cylinders {self.pressure_cylinders!r}: the engine"
+                             f" has cylinders 1-{len(order)}, at least one of them")
+        return tuple(c for c in order if c in chosen)
 
     def validate(self) -> None:
-        if not 1 <= self.cylinders <= SAAB_23.cylinders:
-            raise ValueError(f"plant: cylinders must be 1-{SAAB_23.cylinders}")
+        try:
+            self.geometry()
+        except ValueError as exc:
+            raise ValueError(f"plant: {exc}") from None
+        self.pressure_sensed()
         if self.cycles < 1:
             raise ValueError("plant: cycles must be at least 1")
         if not 0.0 <= self.water <= 1.0:
@@ -129,9 +162,12 @@ class PlantNode(NodeBase):
         # frames carry the cycle modulo their field; matched once per frame
         self._cycle_modulo = 1 << self.rx.contract.cycle_signal(
             self.rx.contract.message("EcuSpark")).length
-        self.monitored = list(config.monitored_cylinders())
-        self.slot = {c: SAAB_23.firing_order.index(c) for c in self.monitored}
-        self.engine = EngineConfig.from_preset(config.preset)
+        self.geometry = config.geometry()
+        self.monitored = list(self.geometry.firing_order)
+        self.slot = {c: i for i, c in enumerate(self.monitored)}
+        self.pressure_sensed = frozenset(config.pressure_sensed())
+        # the preset's physics on this engine (its cylinder count sets the torque)
+        self.engine = replace(EngineConfig.from_preset(config.preset), geometry=self.geometry)
         seeds = np.random.SeedSequence(config.seed).spawn(len(self.monitored))
         self.rng = {c: np.random.default_rng(s) for c, s in zip(self.monitored, seeds,
                                                                 strict=True)}
@@ -173,7 +209,7 @@ class PlantNode(NodeBase):
     def _event(self, index: int) -> _Event:
         k, j = divmod(index, len(self.monitored))
         c = self.monitored[j]
-        return _Event(index, c, k, k * 720.0 + self.slot[c] * 180.0)
+        return _Event(index, c, k, k * 720.0 + self.slot[c] * self.geometry.firing_interval_deg)
 
     def _time_at(self, angle_deg: float) -> float:
         """Clock time when the crank reaches ``angle_deg`` at the present speed."""
@@ -397,8 +433,9 @@ class PlantNode(NodeBase):
         # one buffer of each kind per cycle: the cycle is the buffers' alive counter
         out = segment_buffer("ion", ev.cylinder, ev.cycle, channels.ion_counts, self.classic,
                              counter=ev.cycle)
-        out += segment_buffer("pressure", ev.cylinder, ev.cycle, channels.pressure_counts,
-                              self.classic, counter=ev.cycle)
+        if ev.cylinder in self.pressure_sensed:
+            out += segment_buffer("pressure", ev.cylinder, ev.cycle, channels.pressure_counts,
+                                  self.classic, counter=ev.cycle)
         out.append(self.enc.encode("PlantTruth", {
             "Cylinder": ev.cylinder, "CycleLow": ev.cycle, "Misfire": int(r.misfire),
             "PppTrue": _finite(r.ppp_deg), "Imep": r.imep_bar, "BrakeTorque": r.torque_nm}))

@@ -7,6 +7,11 @@ Sources
 -------
 * Geometry: SAAB 2.3 l NA engine, Publ. 6 Appendix Table 4 (B = S = 90 mm,
   l = 147 mm, a = 45 mm, r_c = 10.1, IVC 53 deg ABDC, EVO 50 deg BBDC).
+  An engine of N cylinders (1-8, :func:`engine_of`) is N such cylinders: the
+  same bore, stroke, rod, compression ratio and valve events, firing every
+  720/N deg in its firing order (the usual orders: :data:`FIRING_ORDERS`).
+  The physics of a cylinder does not depend on N; whole-engine quantities
+  (displacement, torque) are N times a cylinder's.
 * Nominal heat-release parameters: Publ. 7 Table 3 (2300 rpm, 50 Nm) and the
   datum sizes of Publ. 6 Table 2 (T_ivc 300 K, T_w 450 K, p_ivc 0.5 bar).
 * gamma slopes b: Appendix A.2.
@@ -17,10 +22,67 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+#: Cylinder counts the plant can run; the DBC's ``Cylinder`` signals carry 1-8.
+MAX_CYLINDERS = 8
+#: The usual firing order of an engine of each cylinder count (in-line 1-6, the
+#: in-line 7 of odd-before-even, the cross-plane V8 of most European V8s).
+FIRING_ORDERS: dict[int, tuple[int, ...]] = {
+    1: (1,),
+    2: (1, 2),
+    3: (1, 3, 2),
+    4: (1, 3, 4, 2),
+    5: (1, 2, 4, 5, 3),
+    6: (1, 5, 3, 6, 2, 4),
+    7: (1, 3, 5, 7, 2, 4, 6),
+    8: (1, 8, 4, 3, 6, 5, 7, 2),
+}
+
+
+class FiringOrderError(ValueError):
+    """A firing order that is not a permutation of the engine's cylinders (one line)."""
+
+
+def format_firing_order(order: tuple[int, ...]) -> str:
+    return "-".join(str(c) for c in order)
+
+
+def parse_firing_order(text: str) -> tuple[int, ...]:
+    """``"1-8-4-3-6-5-7-2"`` (or commas) -> ``(1, 8, 4, 3, 6, 5, 7, 2)``."""
+    parts = [p.strip() for p in text.replace(",", "-").split("-")]
+    try:
+        return tuple(int(p) for p in parts)
+    except ValueError:
+        raise FiringOrderError(f"firing order {text!r} is not cylinder numbers joined by '-' "
+                               f"(e.g. 1-3-4-2)") from None
+
+
+def check_firing_order(order: tuple[int, ...], cylinders: int) -> None:
+    """Raise :class:`FiringOrderError` naming what is wrong unless ``order`` is a
+    permutation of 1..``cylinders``."""
+    shown = format_firing_order(order)
+    if not 1 <= cylinders <= MAX_CYLINDERS:
+        raise FiringOrderError(f"cylinders must be 1-{MAX_CYLINDERS}, not {cylinders}")
+    if len(order) != cylinders:
+        raise FiringOrderError(f"firing order {shown} has {len(order)} cylinders, the engine "
+                               f"{cylinders}")
+    def listed(cyls) -> str:
+        return ", ".join(map(str, sorted(cyls)))
+
+    outside = {c for c in order if not 1 <= c <= cylinders}
+    problems = ([f"{listed(outside)} not in 1..{cylinders}"] if outside else []) + [
+        f"{listed(cyls)} {what}" for cyls, what in (
+            ({c for c in order if order.count(c) > 1}, "twice"),
+            (set(range(1, cylinders + 1)) - set(order), "missing")) if cyls]
+    if problems:
+        raise FiringOrderError(f"firing order {shown} is not a permutation of 1..{cylinders}: "
+                               f"{'; '.join(problems)}")
+
 
 @dataclass(frozen=True)
 class EngineGeometry:
-    """Slider-crank geometry of one cylinder and the valve events (Publ. 6 Table 4)."""
+    """Slider-crank geometry of one cylinder and the valve events (Publ. 6 Table 4),
+    and the engine's cylinder count and firing order (a permutation of 1..N,
+    checked: :class:`FiringOrderError`)."""
 
     bore_m: float = 0.090
     stroke_m: float = 0.090
@@ -29,7 +91,15 @@ class EngineGeometry:
     cylinders: int = 4
     ivc_deg: float = -127.0  # intake valve closes 53 deg after BDC (-180 + 53)
     evo_deg: float = 130.0  # exhaust valve opens 50 deg before BDC (180 - 50)
-    firing_order: tuple[int, ...] = (1, 3, 4, 2)
+    firing_order: tuple[int, ...] = FIRING_ORDERS[4]
+
+    def __post_init__(self) -> None:
+        check_firing_order(tuple(self.firing_order), self.cylinders)
+
+    @property
+    def firing_interval_deg(self) -> float:
+        """Crank angle between two firings, evenly spaced over the 720 deg cycle."""
+        return 720.0 / self.cylinders
 
     @property
     def crank_radius_m(self) -> float:
@@ -51,6 +121,16 @@ class EngineGeometry:
 
 
 SAAB_23 = EngineGeometry()
+
+
+def engine_of(cylinders: int, firing_order: tuple[int, ...] | None = None) -> EngineGeometry:
+    """An engine of ``cylinders`` SAAB 2.3 l cylinders firing in ``firing_order``
+    (default: the usual order of :data:`FIRING_ORDERS`); a bad count or order is a
+    :class:`FiringOrderError`."""
+    if cylinders not in FIRING_ORDERS:
+        raise FiringOrderError(f"cylinders must be 1-{MAX_CYLINDERS}, not {cylinders}")
+    order = FIRING_ORDERS[cylinders] if firing_order is None else tuple(firing_order)
+    return replace(SAAB_23, cylinders=cylinders, firing_order=order)
 
 
 @dataclass(frozen=True)

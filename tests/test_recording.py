@@ -90,7 +90,7 @@ def test_the_launcher_accounts_for_a_cycle_no_recorder_heard(tmp_path):
     import ionspark_launch
 
     record(tmp_path, [m for k in (0, 1, 3) for m in cycle_frames(k)])
-    rec = ionspark_launch.account_recordings(tmp_path, [tmp_path], 4, 1)
+    rec = ionspark_launch.account_recordings(tmp_path, [tmp_path], 4, (1,))
     assert rec["rows_missing"] == 1 and rec["gaps"] == [[2, 2]]
     assert rec["segments"] == [{"out": ".", "log": True, "log_salvaged": False,
                                 "table_from": "cycles.csv", "rows": 3, "cycles": [0, 3]}]
