@@ -86,13 +86,16 @@ def test_worst_case_stuffing_is_an_upper_bound():
 def test_report_lists_every_case():
     text = busload_report(detail=True)
     rows = [ln for ln in text.splitlines() if ln.startswith(("FD ", "classic "))]
-    assert len([r for r in rows if r.split()[-1].isdigit()]) == 3 * 2 * 3
+    assert len([r for r in rows if r.split()[-1].isdigit()]) == 3 * 4 * 3  # 1, 4, 6, 8 cyl
     assert "IonBuffer" in text and "load %" in text
 
 
 @pytest.mark.parametrize("argv,needle", [
     (["busload", "--rpm", "-100"], "--rpm: '-100' is not positive"),
     (["busload", "--cylinders", "0"], "--cylinders: invalid choice: 0"),
+    (["busload", "--cylinders", "9"], "--cylinders: invalid choice: 9"),
+    (["busload", "--cylinders", "4", "--pressure-cylinders", "5"],
+     "--pressure-cylinders must be within 0..4"),
     (["busload", "--bitrate", "-1"], "--bitrate: -1 is not positive"),
     (["busload", "--classic", "--data-bitrate", "5000000"], "a classic bus has one bit rate"),
     (["calibrate-map", "--preset", "nope"], "--preset: invalid choice: 'nope'"),
@@ -114,7 +117,7 @@ def test_a_bus_of_ones_own_gets_the_whole_table(capsys):
 
     assert ionspark.main(["busload", "--classic", "--bitrate", "1000000"]) in (0, None)
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("classic 1000k")]
-    assert len(rows) == 6  # 1 and 4 cylinders x 1000, 3000, 6000 rpm
+    assert len(rows) == 12  # 1, 4, 6 and 8 cylinders x 1000, 3000, 6000 rpm
 
 
 def test_calibrate_map_refuses_an_output_it_cannot_write_before_it_starts(tmp_path, capsys):
@@ -125,3 +128,34 @@ def test_calibrate_map_refuses_an_output_it_cannot_write_before_it_starts(tmp_pa
         [line] = capsys.readouterr().err.strip().splitlines()
         assert needle in line
     assert list(tmp_path.iterdir()) == []  # nothing left behind
+
+
+def test_pressure_on_fewer_cylinders_takes_only_their_pressure_frames_off():
+    full, one = bus_load(6500, 8), bus_load(6500, 8, pressure_cylinders=1)
+    assert one["messages"]["IonBuffer"] == full["messages"]["IonBuffer"]
+    assert one["messages"]["PressureBuffer"]["frames_per_s"] == pytest.approx(
+        full["messages"]["PressureBuffer"]["frames_per_s"] / 8)
+    # its own full-load speed is where its load reaches 1
+    assert bus_load(one["rpm_at_full_load"], 8, pressure_cylinders=1)["load"] == pytest.approx(1)
+    classic = bus_load(3000, 4, classic=True, pressure_cylinders=0)
+    assert classic["messages"]["PressureBufferClassicCheck"]["frames_per_s"] == 0
+    with pytest.raises(ValueError, match="pressure_cylinders must be within 0..4"):
+        bus_load(3000, 4, pressure_cylinders=5)
+
+
+def test_a_bus_that_cannot_carry_a_run_says_what_would():
+    from dbc.bus_capacity import verdict
+
+    assert verdict(6000, 4, 4, False, 500_000, 2_000_000) is None  # 99.5 %: it fits
+    line = verdict(6500, 8, 8, False, 500_000, 2_000_000)
+    assert line.startswith("FD 500k/2M cannot carry 8 cylinders at 6500 rpm in real time "
+                           "(bus load 213 %")
+    # what it carries, and the buses that carry the run, each checked by the load itself
+    assert "3 cylinders at that speed" in line and "8 up to 3,016 rpm" in line
+    assert bus_load(6500, 3)["load"] <= 1 < bus_load(6500, 4)["load"]
+    assert "FD 1M/5M (95 %)" in line and "FD 1M/4M (76 %) with --pressure-cylinders 1" in line
+    assert bus_load(6500, 8, bitrate=1e6, data_bitrate=5e6)["load"] <= 1
+    assert bus_load(6500, 8, bitrate=1e6, data_bitrate=4e6, pressure_cylinders=1)["load"] <= 1
+    assert "\n" not in line
+    # where one pressure buffer is enough on the same bus, it says so
+    assert "(--pressure-cylinders 1, 81 %)" in verdict(6500, 4, 4, False, 500_000, 2_000_000)

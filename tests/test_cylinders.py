@@ -145,3 +145,45 @@ def test_realtime_fires_every_720_over_n_degrees(tmp_path):
     times, cylinders = zip(*engine_state_cylinders(out), strict=True)
     assert list(cylinders) == list(FIRING_ORDERS[8]) * 8
     assert np.median(np.diff(times)) == pytest.approx(90.0 / (6.0 * 1500.0), rel=0.15)
+
+
+def test_a_realtime_run_the_bus_cannot_carry_is_refused_before_it_starts(tmp_path, capsys):
+    base = ["run", "--scenario", "controller-on", "--pace", "realtime", "--cylinders", "8",
+            "--rpm", "6500", "--cycles", "5", "--interface", "socketcan", "--channel",
+            "nocan7", "--out", str(tmp_path), "--quiet", "--no-plots"]
+    assert ionspark.main([*base, "--bitrate", "500000", "--data-bitrate", "2000000"]) == 2
+    [line] = capsys.readouterr().err.strip().splitlines()
+    assert "FD 500k/2M cannot carry 8 cylinders at 6500 rpm in real time" in line
+    assert "FD 1M/4M (76 %) with --pressure-cylinders 1" in line
+    # on the bus it names, with one pressure buffer, the run goes on to open the interface
+    assert ionspark.main([*base, "--bitrate", "1000000", "--data-bitrate", "4000000",
+                          "--pressure-cylinders", "1"]) == 2
+    [line] = capsys.readouterr().err.strip().splitlines()
+    assert "cannot carry" not in line and "nocan7" in line
+
+
+@pytest.mark.slow
+def test_pressure_on_one_cylinder_only_takes_frames_off_the_bus_and_changes_no_result(
+        tmp_path):
+    (tmp_path / "all").mkdir()
+    out, summary, rows = run(tmp_path, "--cylinders", "4", "--cycles", "12",
+                             "--pressure-cylinders", "1")
+    full_out, _, full_rows = run(tmp_path / "all", "--cylinders", "4", "--cycles", "12")
+    assert summary["complete"] and rows == full_rows  # the same draws, the same loop
+
+    def pressure_cylinders(where: Path) -> set[int]:
+        msg = load_database(None).get_message_by_name("PressureBuffer")
+        return {int(msg.decode(m.data)["Cylinder"]) for m in can.LogReader(str(where / "can.log"))
+                if m.arbitration_id == msg.frame_id}
+
+    assert pressure_cylinders(out) == {1} and pressure_cylinders(full_out) == {1, 2, 3, 4}
+
+
+def test_pressure_feedback_needs_the_pressure_of_every_cylinder(tmp_path, capsys):
+    scenario = tmp_path / "pressure.toml"
+    scenario.write_text(SCENARIO.replace("[[timeline]]", '[[timeline]]\nfeedback = "pressure"'))
+    assert ionspark.main(["run", "--scenario", str(scenario), "--cylinders", "4",
+                          "--pressure-cylinders", "1,3", "--out", str(tmp_path / "o"),
+                          "--quiet", "--no-plots"]) == 2
+    [line] = capsys.readouterr().err.strip().splitlines()
+    assert "pressure feedback needs the pressure of every cylinder" in line and "'1,3'" in line
