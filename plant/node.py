@@ -63,7 +63,7 @@ class PlantNodeConfig:
     firing_order: str = ""  # e.g. "1-5-3-6-2-4"; "" is the usual order of the count
     # cylinders with the validation pressure sensor ("all", or e.g. "1" as in the
     # thesis's lab, Publ. 2 Sec. 2.4: only cylinder one had one): the others publish
-    # no PressureBuffer, which is half the bus load of many cylinders at high speed
+    # no PressureBuffer (a third of the bus load of eight cylinders on CAN FD 500k/2M)
     pressure_cylinders: str = "all"
     cycles: int = 200
     rpm: float = 1500.0
