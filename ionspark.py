@@ -105,6 +105,7 @@ def print_json(obj) -> None:
 def build_parser() -> argparse.ArgumentParser:
     import ionspark_launch as launch
     from pc_host import cli as host_cli
+    from pc_host import range_cli
     from pc_host import study as study_cli
     from plant import analysis_cli, optimal_spark_cli
     from plant import cli as plant_cli
@@ -118,11 +119,13 @@ def build_parser() -> argparse.ArgumentParser:
     analysis_cli.register(sub)
     host_cli.register(sub)
     study = sub.add_parser("study", help="offline studies: the closed loop's efficiency, the "
-                                         "descriptors at optimal spark (Publ. 7)")
+                                         "descriptors at optimal spark (Publ. 7), the "
+                                         "operating range")
     kinds = study.add_subparsers(dest="kind", required=True, metavar="KIND",
                                  parser_class=OneLineParser)
     study_cli.register(kinds)
     optimal_spark_cli.register(kinds)
+    range_cli.register(kinds)
     launch.register(sub)
     return parser
 

@@ -124,7 +124,10 @@ def cylinder_metrics(health: dict, control: dict, c: dict, cylinder: int,
             "spark_moved": h.get("spark_moved"),
             "window_cycles": h.get("window_cycles"),
             "meets_goals": meets_goals(metrics),
-            "loop_state": loop_state(c, cylinder, WINDOW)}
+            # the ECU's status and the host's loop state (closed, holding, pressure
+            # fallback...) over the window, as the run recorded them
+            "loop_state": {**loop_state(c, cylinder, WINDOW),
+                           "host_loop_state": h.get("loop_state_counts")}}
 
 
 def worst(per_cylinder: dict[str, dict]) -> dict:

@@ -98,7 +98,10 @@ def warm_up(task: PointTask) -> None:
     from pc_host.range_feasibility import point_physics
     from pc_host.range_point import build_scenario
 
-    sc, configs = build_scenario(task)
+    try:  # the scenario of every point but its operating point: refused before any run
+        sc, configs = build_scenario(task)
+    except ValueError as exc:  # a ScenarioError, or the plant's own
+        raise RangeStudyError(str(exc)) from None
     warm_up_nodes(sc, configs, False)
     point_physics(task.rpm, task.map_kpa, task.base_offset_deg, configs["plant"].preset)
     import pc_host.analysis  # noqa: F401 - the metrics' module, read after each run

@@ -1,0 +1,154 @@
+"""``ionspark study range``: the command line over :mod:`pc_host.range_study`.
+
+Progress goes to stderr, one line per finished point; the table (or, with
+``--json``, the JSON alone) to stdout. The study's modules are imported only
+when the command runs, so building the parser stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+# pc_host.range_study's defaults, written here too so that building the parser
+# imports no numerics (tests/test_range_study.py keeps them equal)
+RPM_GRID = (1000.0, 1500.0, 2500.0, 3500.0, 4500.0, 5500.0, 6500.0)
+MAP_GRID_KPA = (35.0, 55.0, 80.0, 100.0)
+DEFAULT_CYCLES = 300
+DEFAULT_LOOP_ON_CYCLE = 50
+DEFAULT_BASE_OFFSET_DEG = -6.0
+
+
+def number_list(text: str) -> tuple[float, ...]:
+    """argparse type: a comma-separated list of finite numbers, at least one."""
+    parts = [p.strip() for p in text.split(",")]
+    if not text.strip() or any(not p for p in parts):
+        raise argparse.ArgumentTypeError(f"{text!r}: need a comma-separated list of numbers")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of "
+                                         f"numbers") from None
+    if not all(math.isfinite(v) for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: need finite numbers")
+    return values
+
+
+def _pct(x) -> str:
+    return "   -" if x is None else f"{100 * x:4.0f}"
+
+
+def _deg(x) -> str:
+    return "    -" if x is None else f"{x:+5.2f}"
+
+
+def print_table(res: dict) -> None:
+    p = res["protocol"]
+    print(f"range study: {len(res['rows'])} points, {p['cycles']} cycles each, loop on at "
+          f"cycle {p['loop_on_cycle']} from the base map {p['base_offset_deg']:+g} deg, "
+          f"reference the MBT PPP, metrics over the last {p['window_cycles']} cycles; "
+          f"{res['wall_s']:.0f} s on {res['jobs']} process(es)")
+    print(f"{'rpm':>5s} {'MAP':>4s} {'ref':>5s} {'ok%':>4s} {'fm%':>4s} {'err':>5s} "
+          f"{'SA sd':>5s} {'settle':>6s}  {'verdict':<10s} physics")
+    for r in res["rows"]:
+        miss = [g for g, ok in r["meets_goals"].items() if not ok]
+        rules = ", ".join(x["rule"] for x in r["feasibility"]["reasons"]) or "-"
+        settle = "-" if r["settle_cycles"] is None else str(r["settle_cycles"])
+        fm = r["false_misfire_share"]
+        sd = r["sa_sd_deg"]
+        print(f"{r['rpm']:5.0f} {r['map_kpa']:4.0f} {r['ppp_ref_deg']:5.2f} "
+              f"{_pct(r['ok_share'])} {_pct(fm) if fm is None else f'{100 * fm:4.1f}'} "
+              f"{_deg(r['ppp_error_deg'])} {'    -' if sd is None else f'{sd:5.2f}'} "
+              f"{settle:>6s}  {r['verdict']:<10s} {rules}"
+              + (f"  (missed: {', '.join(miss)})" if miss else ""))
+    c = res["counts"]
+    print(f"{c['meets']} meet every goal, {c['infeasible']} miss goals the physics rules out, "
+          f"{c['defect']} defect(s), {c['incomplete']} incomplete")
+
+
+def report_defects(res: dict) -> None:
+    """One line on stderr per point that missed a goal with no physical reason."""
+    for d in res["defects"]:
+        print(f"study range: DEFECT at {d['rpm']:g} rpm, {d['map_kpa']:g} kPa: missed "
+              f"{', '.join(d['goals']) or 'the run'} with no physical reason",
+              file=sys.stderr)
+
+
+def cmd_range(args: argparse.Namespace):
+    from ionspark import UsageError
+    from pc_host.range_study import RangeConfig, RangeStudyError, default_jobs, range_study
+
+    cfg = RangeConfig(
+        rpm=args.rpm or RPM_GRID, map_kpa=args.map or MAP_GRID_KPA,
+        cycles=args.cycles, loop_on_cycle=args.loop_on, base_offset_deg=args.base_offset,
+        seed=args.seed, cylinders=args.cylinders)
+    jobs = default_jobs() if args.jobs is None else args.jobs
+    try:
+        cfg.validate()
+        _check_plot_dir(args.plot)
+        if not args.quiet:
+            print(f"study range: {len(cfg.points())} points x {cfg.cycles} cycles on {jobs} "
+                  f"process(es)", file=sys.stderr, flush=True)
+        res = range_study(cfg, jobs, out=args.out, progress=None if args.quiet else
+                          lambda line: print(line, file=sys.stderr, flush=True))
+    except RangeStudyError as exc:
+        raise UsageError(str(exc)) from None
+    if args.plot:
+        from pc_host.range_plots import plot_range
+
+        path = plot_range(res, args.plot)
+        if not args.quiet:
+            print(f"  wrote {path}", file=sys.stderr)
+    if not args.quiet:
+        print(f"study range: done in {res['wall_s']:.1f} s", file=sys.stderr)
+    report_defects(res)
+    if not args.json:
+        print_table(res)
+    return res
+
+
+def _check_plot_dir(plot: str | None) -> None:
+    from pathlib import Path
+
+    from pc_host.range_study import RangeStudyError
+
+    if plot is not None and Path(plot).exists() and not Path(plot).is_dir():
+        raise RangeStudyError(f"--plot {plot}: not a directory")
+
+
+def _positive_int(text: str) -> int:
+    from ionspark import positive_int
+
+    return positive_int(text)
+
+
+def register(kinds) -> None:
+    """Add ``range`` to the ``study`` kinds."""
+    from ionspark import finite_float, seed_int
+
+    p = kinds.add_parser(
+        "range", help="the closed loop over speed x load: a controller-on run per point "
+                      "against the goals, with what the physics rules out")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="DIR", help="write DIR/operating_range.png (heat maps)")
+    p.add_argument("--jobs", type=_positive_int, help="worker processes (default: all cores)")
+    p.add_argument("--rpm", type=number_list, metavar="LIST",
+                   help="speeds, e.g. 1500,4500 (default 1000,1500,2500,...,6500)")
+    p.add_argument("--map", type=number_list, metavar="LIST",
+                   help="manifold pressures, kPa (default 35,55,80,100)")
+    p.add_argument("--cycles", type=_positive_int, default=DEFAULT_CYCLES,
+                   help=f"engine cycles per point (default {DEFAULT_CYCLES})")
+    p.add_argument("--loop-on", type=_positive_int, default=DEFAULT_LOOP_ON_CYCLE, metavar="CYCLE",
+                   help=f"cycle the loop switches on (default {DEFAULT_LOOP_ON_CYCLE})")
+    p.add_argument("--base-offset", type=finite_float, default=DEFAULT_BASE_OFFSET_DEG,
+                   metavar="DEG", help="detune of the base map before the loop, deg "
+                                       f"(default {DEFAULT_BASE_OFFSET_DEG:g})")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (default 0)")
+    p.add_argument("--cylinders", type=_positive_int, default=1,
+                   help="monitored cylinders (default 1; the row shows the worst)")
+    p.add_argument("--out", metavar="DIR",
+                   help="keep each point's recording in DIR/<rpm>rpm-<map>kpa/ "
+                        "(default: a temporary directory, removed)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(handler=cmd_range)
