@@ -43,13 +43,17 @@ def _deg(x) -> str:
     return "    -" if x is None else f"{x:+5.2f}"
 
 
+def _se(x) -> str:
+    return "   -" if x is None else f"{x:4.2f}"
+
+
 def print_table(res: dict) -> None:
     p = res["protocol"]
     print(f"range study: {len(res['rows'])} points, {p['cycles']} cycles each, loop on at "
           f"cycle {p['loop_on_cycle']} from the base map {p['base_offset_deg']:+g} deg, "
           f"reference the MBT PPP, metrics over the last {p['window_cycles']} cycles; "
           f"{res['wall_s']:.0f} s on {res['jobs']} process(es)")
-    print(f"{'rpm':>5s} {'MAP':>4s} {'ref':>5s} {'ok%':>4s} {'fm%':>4s} {'err':>5s} "
+    print(f"{'rpm':>5s} {'MAP':>4s} {'ref':>5s} {'ok%':>4s} {'fm%':>4s} {'err':>5s} {'+-se':>4s} "
           f"{'SA sd':>5s} {'settle':>6s}  {'verdict':<10s} physics")
     for r in res["rows"]:
         miss = [g for g, ok in r["meets_goals"].items() if not ok]
@@ -59,7 +63,8 @@ def print_table(res: dict) -> None:
         sd = r["sa_sd_deg"]
         print(f"{r['rpm']:5.0f} {r['map_kpa']:4.0f} {r['ppp_ref_deg']:5.2f} "
               f"{_pct(r['ok_share'])} {_pct(fm) if fm is None else f'{100 * fm:4.1f}'} "
-              f"{_deg(r['ppp_error_deg'])} {'    -' if sd is None else f'{sd:5.2f}'} "
+              f"{_deg(r['ppp_error_deg'])} {_se(r.get('ppp_error_se_deg'))} "
+              f"{'    -' if sd is None else f'{sd:5.2f}'} "
               f"{settle:>6s}  {r['verdict']:<10s} {rules}"
               + (f"  (missed: {', '.join(miss)})" if miss else ""))
     c = res["counts"]

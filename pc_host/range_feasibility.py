@@ -26,7 +26,9 @@ that misses its goals without a rule against it shows up as a defect:
 * ``clamp``: the ECU's correction is clamped (``EcuConfig.correction_*``) and
   its spark limited (``spark_*``), whatever the host sends. When the MBT spark
   is outside base map + detune + the correction range, the loop ends at the
-  clamp and the PPP error goal is out of reach.
+  clamp: the PPP error goal is out of reach, and every other figure is that of
+  another spark than the point's (later spark, lower peak pressure, more weak
+  post flames), so no goal is judged there.
 """
 
 from __future__ import annotations
@@ -144,9 +146,10 @@ def feasibility(phys: PointPhysics) -> dict:
     lo, hi = phys.spark_reach_deg
     if not lo <= phys.mbt_sa_deg <= hi:
         reasons.append({
-            "rule": "clamp", "goals": ["ppp_error_deg"],
+            "rule": "clamp", "goals": list(GOAL_NAMES),
             "why": (f"MBT spark {phys.mbt_sa_deg:.1f} deg BTDC is outside what the ECU's clamps "
-                    f"let the loop command here ({lo:.1f} to {hi:.1f} deg)")})
+                    f"let the loop command here ({lo:.1f} to {hi:.1f} deg): the loop ends at "
+                    f"the clamp, away from the point's optimum")})
     facts = asdict(phys)
     facts["spark_reach_deg"] = list(phys.spark_reach_deg)
     facts["ok_share_ceiling"] = ceiling

@@ -75,8 +75,7 @@ def _panel(fig, ax, res: dict, key: str, title: str, scale: float, fmt: str, cma
         vmax = max(float(finite.max()) if finite.size else 1.0, 1e-9)
         if key == "ok_share":
             vmax = 100.0
-    cm = matplotlib.colormaps[cmap].copy()
-    cm.set_bad("0.85")
+    cm = matplotlib.colormaps[cmap].with_extremes(bad="0.85")
     im = ax.imshow(np.ma.masked_invalid(z), origin="lower", cmap=cm, vmin=vmin, vmax=vmax,
                    aspect="auto")
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)

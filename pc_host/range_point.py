@@ -106,6 +106,21 @@ def loop_state(c: dict[str, np.ndarray], cylinder: int, window: int) -> dict:
                                        if "clamped" in k)) / n}
 
 
+def ppp_error_se(c: dict[str, np.ndarray], cylinder: int, window: int) -> float | None:
+    """Standard error of the window's mean PPP error (the fired cycles' SD over
+    the root of their number): how far from the goal's 0.5 deg the measured mean
+    can be by chance alone (successive cycles' errors are nearly independent, the
+    loop moves the spark slowly)."""
+    from pc_host.analysis import reference_target
+
+    rows = np.flatnonzero(c["cylinder"] == cylinder)
+    rows = rows[c["controller_on"][rows] > 0][-window:]
+    target = reference_target(c["ppp_ref_deg"][rows], c["ppp_ref_used_deg"][rows])
+    err = (c["ppp_true_deg"][rows] - target)[c["misfire"][rows] == 0]
+    err = err[np.isfinite(err)]
+    return float(np.std(err, ddof=1) / np.sqrt(err.size)) if err.size > 2 else None
+
+
 def settle_cycles(control: dict, cylinder: int, loop_on_cycle: int) -> int | None:
     """Cycles from the switch-on to the PPP held within 1 deg (``step_metrics``)."""
     steps = control.get(f"cylinder_{cylinder}", [])
@@ -118,6 +133,7 @@ def cylinder_metrics(health: dict, control: dict, c: dict, cylinder: int,
     h = health[f"cylinder_{cylinder}"]
     metrics = {k: h.get(k) for k in GOAL_NAMES}
     return {**metrics,
+            "ppp_error_se_deg": ppp_error_se(c, cylinder, WINDOW),
             "settle_cycles": settle_cycles(control, cylinder, loop_on_cycle),
             "closed_loop_effective": h.get("closed_loop_effective"),
             "reason": h.get("reason"),
@@ -139,8 +155,11 @@ def worst(per_cylinder: dict[str, dict]) -> dict:
         values = [r[key] for r in rows if r[key] is not None and np.isfinite(r[key])]
         out[key] = pick(values) if len(values) == len(rows) else None
     errors = [r["ppp_error_deg"] for r in rows]
-    out["ppp_error_deg"] = (max(errors, key=abs) if all(
-        e is not None and np.isfinite(e) for e in errors) else None)
+    if all(e is not None and np.isfinite(e) for e in errors):
+        k = int(np.argmax(np.abs(errors)))
+        out["ppp_error_deg"], out["ppp_error_se_deg"] = errors[k], rows[k]["ppp_error_se_deg"]
+    else:
+        out["ppp_error_deg"] = out["ppp_error_se_deg"] = None
     settles = [r["settle_cycles"] for r in rows]
     out["settle_cycles"] = None if None in settles else max(settles)
     return out
@@ -180,7 +199,8 @@ def run_point(task: PointTask) -> dict:
         per_cyl = {f"cylinder_{n}": cylinder_metrics(health, control, c, n, task.loop_on_cycle)
                    for n in cylinders if f"cylinder_{n}" in health}
     complete = bool(summary["complete"]) and len(per_cyl) == len(cylinders)
-    head = worst(per_cyl) if per_cyl else {k: None for k in (*GOAL_NAMES, "settle_cycles")}
+    head = worst(per_cyl) if per_cyl else {
+        k: None for k in (*GOAL_NAMES, "ppp_error_se_deg", "settle_cycles")}
     meets = meets_goals(head)
     kind, unexplained = verdict(meets, note, complete)
     return {

@@ -69,6 +69,18 @@ class RangeConfig:
             raise RangeStudyError(
                 f"{self.cycles} cycles leave fewer than {MIN_CLOSED_CYCLES} with the loop on "
                 f"(it switches on at cycle {self.loop_on_cycle})")
+        self.check_scenario()
+
+    def check_scenario(self) -> None:
+        """Build the first point's scenario: the nodes' settings (cylinders, detune)
+        are refused here, before any run, in the nodes' own words."""
+        from pc_host.range_point import build_scenario
+
+        task = tasks(self, Path("."))[0]
+        try:
+            build_scenario(task)
+        except ValueError as exc:  # a ScenarioError, or the plant's own
+            raise RangeStudyError(str(exc)) from None
 
     def points(self) -> list[tuple[float, float]]:
         """(rpm, MAP) in grid order: speed outer, load inner."""
@@ -98,10 +110,7 @@ def warm_up(task: PointTask) -> None:
     from pc_host.range_feasibility import point_physics
     from pc_host.range_point import build_scenario
 
-    try:  # the scenario of every point but its operating point: refused before any run
-        sc, configs = build_scenario(task)
-    except ValueError as exc:  # a ScenarioError, or the plant's own
-        raise RangeStudyError(str(exc)) from None
+    sc, configs = build_scenario(task)
     warm_up_nodes(sc, configs, False)
     point_physics(task.rpm, task.map_kpa, task.base_offset_deg, configs["plant"].preset)
     import pc_host.analysis  # noqa: F401 - the metrics' module, read after each run
