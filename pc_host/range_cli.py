@@ -61,7 +61,8 @@ def print_table(res: dict) -> None:
         settle = "-" if r["settle_cycles"] is None else str(r["settle_cycles"])
         fm = r["false_misfire_share"]
         sd = r["sa_sd_deg"]
-        print(f"{r['rpm']:5.0f} {r['map_kpa']:4.0f} {r['ppp_ref_deg']:5.2f} "
+        ref = "    -" if r["ppp_ref_deg"] is None else f"{r['ppp_ref_deg']:5.2f}"
+        print(f"{r['rpm']:5.0f} {r['map_kpa']:4.0f} {ref} "
               f"{_pct(r['ok_share'])} {_pct(fm) if fm is None else f'{100 * fm:4.1f}'} "
               f"{_deg(r['ppp_error_deg'])} {_se(r.get('ppp_error_se_deg'))} "
               f"{'    -' if sd is None else f'{sd:5.2f}'} "
@@ -73,11 +74,16 @@ def print_table(res: dict) -> None:
 
 
 def report_defects(res: dict) -> None:
-    """One line on stderr per point that missed a goal with no physical reason."""
+    """One line on stderr per point that missed a goal with no physical reason,
+    or that could not be run."""
     for d in res["defects"]:
-        print(f"study range: DEFECT at {d['rpm']:g} rpm, {d['map_kpa']:g} kPa: missed "
-              f"{', '.join(d['goals']) or 'the run'} with no physical reason",
-              file=sys.stderr)
+        where = f"{d['rpm']:g} rpm, {d['map_kpa']:g} kPa"
+        if d["verdict"] == "incomplete":
+            why = "; ".join(f"{k}: {v}" for k, v in d["incomplete"].items()) or "rows missing"
+            print(f"study range: INCOMPLETE at {where}: {why}", file=sys.stderr)
+        else:
+            print(f"study range: DEFECT at {where}: missed {', '.join(d['goals'])} with no "
+                  f"physical reason", file=sys.stderr)
 
 
 def cmd_range(args: argparse.Namespace):

@@ -227,3 +227,23 @@ def run_point(task: PointTask) -> dict:
         "deadline_misses": summary.get("deadline_misses"),
         "wall_s": time.monotonic() - t0,
     }
+
+
+def run_point_or_report(task: PointTask) -> dict:
+    """:func:`run_point`, or, when the point could not be run (a node failed, the
+    run timed out, the physics had no answer), a row that says so: verdict
+    ``incomplete`` and the error, every figure None. One broken point does not
+    take the other points' results with it, and it is named, never skipped."""
+    try:
+        return run_point(task)
+    except Exception as exc:  # reported in the row and on stderr, not swallowed
+        none = dict.fromkeys((*GOAL_NAMES, "ppp_error_se_deg", "settle_cycles"))
+        return {"rpm": task.rpm, "map_kpa": task.map_kpa, **none,
+                "ppp_ref_deg": None, "reference": None, "mbt_sa_deg": None,
+                "meets_goals": dict.fromkeys(GOAL_NAMES, False), "meets_all": False,
+                "verdict": "incomplete", "unexplained_goals": list(GOAL_NAMES),
+                "feasibility": {"feasible": None, "reasons": [], "physics": {}},
+                "closed_loop_effective": False, "loop_state": {}, "cylinders": {},
+                "complete": False, "incomplete": {"error": f"{type(exc).__name__}: {exc}"},
+                "deadline_misses": None, "wall_s": None}
+

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pc_host.range_goals import GOAL_TEXT
-from pc_host.range_point import WINDOW, PointTask, run_point
+from pc_host.range_point import WINDOW, PointTask, run_point_or_report
 
 RPM_GRID = (1000.0, 1500.0, 2500.0, 3500.0, 4500.0, 5500.0, 6500.0)
 MAP_GRID_KPA = (35.0, 55.0, 80.0, 100.0)
@@ -153,11 +153,11 @@ def run_tasks(todo: list[PointTask], jobs: int,
 
     if jobs <= 1 or len(todo) == 1:
         for i, task in enumerate(todo):
-            rows[i] = run_point(task)
+            rows[i] = run_point_or_report(task)
             done(i, i + 1)
     else:
         with _pool(min(jobs, len(todo))) as pool:
-            futures = {pool.submit(run_point, task): i for i, task in enumerate(todo)}
+            futures = {pool.submit(run_point_or_report, task): i for i, task in enumerate(todo)}
             for n, fut in enumerate(as_completed(futures), 1):
                 i = futures[fut]
                 rows[i] = fut.result()
@@ -199,7 +199,8 @@ def range_study(cfg: RangeConfig, jobs: int = 1, out: str | Path | None = None,
         "wall_s": time.monotonic() - t0,
         "counts": {v: sum(r["verdict"] == v for r in rows)
                    for v in ("meets", "infeasible", "defect", "incomplete")},
-        "defects": [{"rpm": r["rpm"], "map_kpa": r["map_kpa"], "goals": r["unexplained_goals"]}
+        "defects": [{"rpm": r["rpm"], "map_kpa": r["map_kpa"], "verdict": r["verdict"],
+                     "goals": r["unexplained_goals"], "incomplete": r["incomplete"]}
                     for r in rows if r["verdict"] in ("defect", "incomplete")],
         "rows": rows,
     }

@@ -12,7 +12,7 @@ import ionspark
 from pc_host import range_cli, range_study
 from pc_host.range_feasibility import PointPhysics, feasibility, point_physics, ruled_out
 from pc_host.range_goals import GOAL_NAMES, OK_SHARE_MIN, meets_goals
-from pc_host.range_point import verdict
+from pc_host.range_point import PointTask, run_point_or_report, verdict
 
 ROW_FIELDS = ("rpm", "map_kpa", "ok_share", "false_misfire_share", "ppp_error_deg",
               "sa_sd_deg", "settle_cycles", "ppp_ref_deg", "reference", "meets_goals",
@@ -67,6 +67,28 @@ def test_bad_input_is_one_line(argv, message, capsys):
     assert code == 2
     assert message in err
     assert err.count("\n") == 1, err
+
+
+def test_a_point_that_cannot_run_is_named_not_dropped(tmp_path, capsys):
+    """A point whose run fails (here: its output directory is a file) is a row
+    with verdict ``incomplete`` and the error; the table and the defects show it."""
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")
+    row = run_point_or_report(PointTask(rpm=1500.0, map_kpa=55.0, cycles=40, loop_on_cycle=10,
+                                        base_offset_deg=-6.0, seed=0, cylinders=1,
+                                        out_dir=str(blocker / "point")))
+    assert row["verdict"] == "incomplete" and not row["complete"]
+    assert "not-a-dir" in row["incomplete"]["error"]
+    res = {"protocol": {"cycles": 40, "loop_on_cycle": 10, "base_offset_deg": -6.0,
+                        "window_cycles": 100}, "wall_s": 0.0, "jobs": 1, "rows": [row],
+           "counts": {"meets": 0, "infeasible": 0, "defect": 0, "incomplete": 1},
+           "defects": [{"rpm": 1500.0, "map_kpa": 55.0, "verdict": "incomplete",
+                        "goals": list(GOAL_NAMES), "incomplete": row["incomplete"]}]}
+    range_cli.print_table(res)
+    range_cli.report_defects(res)
+    out, err = capsys.readouterr()
+    assert "incomplete" in out
+    assert err.startswith("study range: INCOMPLETE at 1500 rpm, 55 kPa:")
 
 
 def test_jobs_below_one_refused_by_the_library():
