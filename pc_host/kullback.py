@@ -252,7 +252,9 @@ CORR_PARAMS = {
     "ff_sd_max": 4.5,  # a flame-front peak is a few degrees wide ...
     "width_ratio": 1.3,  # ... and narrower than the post flame behind it
     "strip_margin": 0.0,  # J1 may rise this much when a flame-front peak is moved
-    "top_frac": 0.3,  # PPP = centroid of the post-flame class above 30 % of its peak
+    "top_frac": 0.3,  # the post-flame class's centroid above 30 % of its peak ...
+    "vertex_frac": 0.75,  # ... refined by a log-parabola through its top 25 % (0: off)
+    "valley_frac": 0.8,  # two modes need a valley below 80 % of the lower peak between them
 }
 MAX_STRIPS = 2  # at most two flame-front peaks are moved out of class 2
 
@@ -632,6 +634,79 @@ def _extend_trace(theta, w, total, mu, q_min, var1_min, var2_min, trace, last, u
 
 
 @njit(cache=True)
+def _has_valley(w, lo, t, n, frac):
+    """Whether ``w`` dips below ``frac`` of the lower of the two class maxima
+    (class 1 = ``w[lo:t+1]``, class 2 = ``w[t+1:n]``) somewhere between them."""
+    i1, i2 = lo, t + 1
+    for i in range(lo, t + 1):
+        if w[i] > w[i1]:
+            i1 = i
+    for i in range(t + 1, n):
+        if w[i] > w[i2]:
+            i2 = i
+    low = w[i1]
+    for i in range(i1, i2 + 1):
+        if w[i] < low:
+            low = w[i]
+    return low < frac * min(w[i1], w[i2])
+
+
+@njit(cache=True)
+def _log_parabola_vertex(theta, w, first, n, cut):
+    """Vertex of the parabola fitted (least squares) to log w over the run of
+    samples above ``cut`` around the maximum of ``w[first:n]``; NaN when the
+    run has fewer than 3 samples, the parabola opens upwards or its vertex
+    falls outside the run.
+
+    A Gaussian is a parabola in log, so on the top of the post-flame hump the
+    vertex is its peak: unlike a centroid it is not pulled late by the hump's
+    skew (the current follows the pressure, which falls slower than it rises)
+    nor shifted when the ignition window cuts the rising flank below ``cut``.
+    """
+    j = first
+    for i in range(first, n):
+        if w[i] > w[j]:
+            j = i
+    lo, hi = j, j
+    while lo > first and w[lo - 1] > cut:
+        lo -= 1
+    while hi < n - 1 and w[hi + 1] > cut:
+        hi += 1
+    m = hi - lo + 1
+    if m < 3:
+        return np.nan
+    xm = 0.0
+    for i in range(lo, hi + 1):
+        xm += theta[i]
+    xm /= m
+    # Normal equations of y = c0 + c1 x + c2 x^2 on x = theta - mean (well conditioned).
+    s1 = s2 = s3 = s4 = 0.0
+    t0 = t1 = t2 = 0.0
+    for i in range(lo, hi + 1):
+        x = theta[i] - xm
+        y = math.log(w[i])
+        x2 = x * x
+        s1 += x
+        s2 += x2
+        s3 += x2 * x
+        s4 += x2 * x2
+        t0 += y
+        t1 += x * y
+        t2 += x2 * y
+    det = m * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+    if det == 0.0:
+        return np.nan
+    c1 = (m * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s3 * s2) + s2 * (s1 * t2 - t1 * s2)) / det
+    c2 = (m * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)) / det
+    if not c2 < 0.0:
+        return np.nan
+    v = xm - c1 / (2.0 * c2)
+    if not theta[lo] <= v <= theta[hi]:
+        return np.nan
+    return v
+
+
+@njit(cache=True)
 def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, trace, tmp, out):
     """One cycle of the corrected estimator (see :func:`kullback_corrected`).
 
@@ -706,6 +781,12 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, tra
                 mode += 1
             else:
                 break
+    # (c') No valley between the classes: the split cut one hump in two (a
+    # skewed or window-truncated post flame alone, the flame front hidden in a
+    # long ignition window); take it as one mode when that is admissible.
+    if t >= 0 and lone_ok and not _has_valley(w, lo, t, n, params[8]):
+        t = -1
+        mode = 0
     # (d) PPP: centroid of class 2 above top_frac of its peak (w is 0 before lo).
     first = max(t + 1, lo)
     peak = 0.0
@@ -722,6 +803,10 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, tra
         return
     out[0] = num / den
     out[10] = peak
+    if params[7] > 0.0:
+        vertex = _log_parabola_vertex(theta, w, first, n, params[7] * peak)
+        if math.isfinite(vertex):
+            out[0] = vertex
     spread = 0.0
     for i in range(first, n):
         if w[i] > cut:
@@ -738,7 +823,11 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, tra
             left = w[i - 1] if i > i0 else 0.0
             right = w[i + 1]
             if w[i] >= 0.5 * top1 and w[i] >= left and w[i] >= right:
-                out[13] = theta[i]
+                # A maximum on the window's first sample is the flank of a peak
+                # the ignition window hides: its angle is unknown (NaN), not
+                # the window's end.
+                if i > i0 or i0 == 0:
+                    out[13] = theta[i]
                 break
     if t < 0:
         out[1] = theta[i0] - 0.5 if i0 < n else np.nan

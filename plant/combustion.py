@@ -73,9 +73,22 @@ def operating_point_factor(burn: BurnModel, rpm: float, p_ivc_pa: float) -> floa
     """Multiplier on both burn angles for speed and load (Table 2 trends).
 
     Load: burn angles fall with load, as (p_ivc/p_ref)^load_exponent (Fig. 12,
-    bottom). Speed: they rise with speed at low speed and fall at high speed
-    (Fig. 12, top): a log-quadratic hump peaking at ``speed_peak_rpm``, unity at
-    the reference speed.
+    bottom). Speed, inside the measured range (1000-3500 rpm, Publ. 7 Sec. 5):
+    they rise with speed at low speed and fall at high speed (Fig. 12, top), a
+    log-quadratic hump peaking at ``speed_peak_rpm``, unity at the reference
+    speed.
+
+    Above ``speed_data_max_rpm`` the thesis has no data, and the hump must not
+    be extrapolated: it would keep shortening the burn in crank degrees (by a
+    quarter at 6000 rpm), i.e. the burn *time* would shrink faster than 1/N.
+    The turbulent flame speed grows at most in proportion to the mean piston
+    speed (u' ~ S_p, Heywood 1988 Sec. 9.3 and 14.5), so the burn angles in
+    crank degrees cannot fall without bound; the flame-development angle
+    in fact grows, roughly as N^(1/3) (Hires, Tabaczynski and Novak, SAE
+    780232, the correlation Heywood's Sec. 9.3 reproduces), which is why MBT
+    advances with speed on every production map. Beyond the data the factor
+    is therefore continued as (N / speed_data_max_rpm)^speed_exponent_high
+    from its value at the last measured speed.
     """
     load = (p_ivc_pa / burn.p_ivc_ref_pa) ** burn.load_exponent
 
@@ -83,7 +96,12 @@ def operating_point_factor(burn: BurnModel, rpm: float, p_ivc_pa: float) -> floa
         x = math.log(n / burn.speed_peak_rpm)
         return math.exp(-burn.speed_curvature * x * x)
 
-    return load * hump(rpm) / hump(burn.rpm_ref)
+    n_max = burn.speed_data_max_rpm
+    if rpm > n_max:
+        speed = hump(n_max) * (rpm / n_max) ** burn.speed_exponent_high
+    else:
+        speed = hump(rpm)
+    return load * speed / hump(burn.rpm_ref)
 
 
 def environment_factor(env: Environment) -> float:

@@ -105,6 +105,8 @@ class BurnModel:
     load_exponent: float = -0.25  # burn angles shrink with load (Fig. 12, bottom)
     speed_curvature: float = 0.35  # burn angles peak at mid speed (Fig. 12, top)
     speed_peak_rpm: float = 2300.0
+    speed_data_max_rpm: float = 3500.0  # the thesis's highest measured speed (Publ. 7 Sec. 5)
+    speed_exponent_high: float = 1.0 / 3.0  # beyond it: burn angles ~ N^(1/3) (Hires et al.)
 
 
 @dataclass(frozen=True)
