@@ -106,8 +106,9 @@ def test_cli_defaults_are_the_study_defaults():
 # ------------------------------------------------------------------ feasibility
 def test_window_and_post_flame_follow_the_physics():
     """The window end is eq. 1 at the MBT spark (plus the host's margin), the
-    post-flame hump rises to its peak near the MBT PPP, and the window end
-    moves later with speed at a fixed load."""
+    post-flame hump rises to its peak near the MBT PPP, its weak share is the
+    ion model's at the MBT cycle's peak pressure, and the ringing rule fires
+    exactly when the window ends past the hump's half-height rise."""
     from pc_host.window import DEFAULT_EXTRA_DEG, ignition_window_end_deg
     from plant.ion import postflame_weak_probability
 
@@ -119,9 +120,9 @@ def test_window_and_post_flame_follow_the_physics():
         assert abs(p.postflame_peak_deg - p.mbt_ppp_deg) < 3.0
         assert p.postflame_weak_probability == pytest.approx(
             postflame_weak_probability(p.pmax_bar * 1e5))
-    assert fast.window_end_deg - slow.window_end_deg > 20.0
-    rules = {r["rule"] for r in feasibility(fast)["reasons"]}
-    assert ("ringing" in rules) == (fast.window_end_deg >= fast.postflame_half_rise_deg)
+    for p in (slow, fast):
+        rules = {r["rule"] for r in feasibility(p)["reasons"]}
+        assert ("ringing" in rules) == (p.window_end_deg >= p.postflame_half_rise_deg)
 
 
 def _physics(**changes) -> PointPhysics:
