@@ -86,6 +86,8 @@ def run_experiment(sc, configs: dict, out_dir: Path) -> dict:
     from ionspark_launch import run_threads, write_results
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("summary.json", "cycles.csv", "can.log"):  # as ionspark run: never an old
+        (out_dir / stale).unlink(missing_ok=True)  # result read as this run's
     timeout = max(120.0, 0.05 * sc.cycles * configs["plant"].cylinders)
     summary = run_threads(sc, configs, False, out_dir, False, timeout)
     write_results(summary, out_dir, plots=False)
