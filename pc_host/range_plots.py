@@ -16,6 +16,7 @@ import numpy as np
 from pc_host.range_feasibility import ruled_out
 from pc_host.range_goals import GOAL_TEXT
 
+ERROR_SPAN_DEG = 3.0  # colour range of the PPP error panel, +- deg (six goal widths)
 RULE_LETTER = {"ringing": "R", "post_flame": "P", "clamp": "C"}
 #: per panel: row key, title, unit scale, text format, colour map, goal key (None: no goal)
 PANELS = (
@@ -67,9 +68,15 @@ def _panel(fig, ax, res: dict, key: str, title: str, scale: float, fmt: str, cma
 
     z = _grid(res, key, scale)
     finite = z[np.isfinite(z)]
-    if cmap == "RdBu_r":  # the error: symmetric about 0, at least the goal's band twice
-        lim = max(1.0, float(np.max(np.abs(finite))) if finite.size else 1.0)
+    extend = "neither"
+    if cmap == "RdBu_r":
+        # the error: symmetric about 0 and at most +-ERROR_SPAN_DEG, so that the
+        # goal's +-0.5 deg stays visible next to a point many degrees off (its
+        # number is in the cell)
+        big = float(np.max(np.abs(finite))) if finite.size else 1.0
+        lim = min(max(1.0, big), ERROR_SPAN_DEG)
         vmin, vmax = -lim, lim
+        extend = "both" if big > lim else "neither"
     else:
         vmin = 0.0
         vmax = max(float(finite.max()) if finite.size else 1.0, 1e-9)
@@ -78,7 +85,7 @@ def _panel(fig, ax, res: dict, key: str, title: str, scale: float, fmt: str, cma
     cm = matplotlib.colormaps[cmap].with_extremes(bad="0.85")
     im = ax.imshow(np.ma.masked_invalid(z), origin="lower", cmap=cm, vmin=vmin, vmax=vmax,
                    aspect="auto")
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend=extend)
     for (y, x), v in np.ndenumerate(z):
         text = "-" if not math.isfinite(v) else fmt.format(v)
         # dark text on the light half of the map, white on the dark half
