@@ -19,6 +19,7 @@ protocol set for the point:
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -132,6 +133,9 @@ def settle_cycles(control: dict, cylinder: int, loop_on_cycle: int) -> int | Non
 
 def cylinder_metrics(health: dict, control: dict, c: dict, cylinder: int,
                      loop_on_cycle: int) -> dict:
+    """One cylinder's figures: ``loop_health``'s goal metrics and verdict on the
+    loop, the settle of the switch-on step, the error's standard error, the
+    goals met and the loop's state over the window."""
     h = health[f"cylinder_{cylinder}"]
     metrics = {k: h.get(k) for k in GOAL_NAMES}
     return {**metrics,
@@ -181,8 +185,6 @@ def verdict(meets: dict[str, bool], note: dict, complete: bool) -> tuple[str, li
 
 def run_point(task: PointTask) -> dict:
     """One row of the study: the experiment at ``task``'s point and its verdict."""
-    import time
-
     from pc_host.analysis import loop_health, read_cycles
 
     t0 = time.monotonic()
