@@ -73,6 +73,39 @@ def print_table(res: dict) -> None:
           f"{c['defect']} defect(s), {c['incomplete']} incomplete")
 
 
+SHORT_GOAL = {"ok_share": "ok", "false_misfire_share": "fm", "ppp_error_deg": "err",
+              "sa_sd_deg": "SD"}
+
+
+def _md(x, fmt: str, scale: float = 1.0) -> str:
+    return "–" if x is None else fmt.format(scale * x)
+
+
+def print_markdown(res: dict) -> None:
+    """The rows as the Markdown table of docs/operating-range.md."""
+    from pc_host.range_feasibility import RULE_LETTER
+
+    print("| rpm | MAP kPa | ref (MBT PPP) ° | ok % | false misfires % | PPP error ° (± se) "
+          "| SA SD ° | settle cycles | physics | verdict (goals missed) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for r in res["rows"]:
+        miss = [SHORT_GOAL[g] for g, ok in r["meets_goals"].items() if not ok]
+        v = r["verdict"] + (f" ({', '.join(miss)})" if miss else "")
+        if r["verdict"] == "defect":
+            why = ", ".join(SHORT_GOAL[g] for g in r["unexplained_goals"])
+            v = f"**defect** ({', '.join(miss)}; unexplained: {why})"
+        rules = ", ".join(RULE_LETTER.get(x["rule"], x["rule"])
+                          for x in r["feasibility"]["reasons"]) or "–"
+        err = (_md(r["ppp_error_deg"], "{:+.2f}")
+               + ("" if r.get("ppp_error_se_deg") is None
+                  else f" ± {r['ppp_error_se_deg']:.2f}"))
+        print(f"| {r['rpm']:g} | {r['map_kpa']:g} | {_md(r['ppp_ref_deg'], '{:.2f}')} "
+              f"| {_md(r['ok_share'], '{:.0f}', 100)} "
+              f"| {_md(r['false_misfire_share'], '{:.1f}', 100)} | {err} "
+              f"| {_md(r['sa_sd_deg'], '{:.2f}')} | {_md(r['settle_cycles'], '{:.0f}')} "
+              f"| {rules} | {v} |")
+
+
 def report_defects(res: dict) -> None:
     """One line on stderr per point that missed a goal with no physical reason,
     or that could not be run."""
@@ -114,7 +147,9 @@ def cmd_range(args: argparse.Namespace):
     if not args.quiet:
         print(f"study range: done in {res['wall_s']:.1f} s", file=sys.stderr)
     report_defects(res)
-    if not args.json:
+    if args.markdown:
+        print_markdown(res)
+    elif not args.json:
         print_table(res)
     return res
 
@@ -141,7 +176,10 @@ def register(kinds) -> None:
     p = kinds.add_parser(
         "range", help="the closed loop over speed x load: a controller-on run per point "
                       "against the goals, with what the physics rules out")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--json", action="store_true", help="print the result as JSON")
+    out.add_argument("--markdown", action="store_true",
+                     help="print the rows as the Markdown table of docs/operating-range.md")
     p.add_argument("--plot", metavar="DIR", help="write DIR/operating_range.png (heat maps)")
     p.add_argument("--jobs", type=_positive_int, help="worker processes (default: all cores)")
     p.add_argument("--rpm", type=number_list, metavar="LIST",

@@ -39,6 +39,9 @@ import numpy as np
 
 from pc_host.range_goals import GOAL_NAMES, OK_SHARE_MIN
 
+#: the rules' letters in the table and the heat map
+RULE_LETTER = {"ringing": "R", "post_flame": "P", "clamp": "C"}
+
 
 class FeasibilityError(ValueError):
     """The physics of a point could not be evaluated (one-line message)."""

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pc_host.range_feasibility import ruled_out
+from pc_host.range_feasibility import RULE_LETTER, ruled_out
 from pc_host.range_goals import GOAL_TEXT
 
 ERROR_SPAN_DEG = 3.0  # colour range of the PPP error panel, +- deg (six goal widths)
-RULE_LETTER = {"ringing": "R", "post_flame": "P", "clamp": "C"}
 #: per panel: row key, title, unit scale, text format, colour map, goal key (None: no goal)
 PANELS = (
     ("ok_share", "usable (ok) estimates [%]", 100.0, "{:.0f}", "viridis", "ok_share"),

@@ -45,6 +45,10 @@ def test_small_grid_end_to_end(tmp_path, capsys):
         assert (r["verdict"], r["unexplained_goals"]) == (kind, unexplained)
     assert res["rows"][0]["ppp_ref_deg"] != res["rows"][1]["ppp_ref_deg"]
     assert (tmp_path / "figs" / "operating_range.png").read_bytes()[:4] == b"\x89PNG"
+    range_cli.print_markdown(res)
+    table = capsys.readouterr().out.splitlines()
+    assert len(table) == 2 + len(res["rows"])
+    assert table[2].startswith("| 1500 | 55 | ") and res["rows"][0]["verdict"] in table[2]
 
 
 @pytest.mark.parametrize("argv, message", [
