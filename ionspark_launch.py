@@ -360,7 +360,10 @@ def open_bus(args: argparse.Namespace, cfg: dict | None = None) -> can.BusABC:
 # ------------------------------------------------------------------ one process
 class Progress:
     """Progress on stderr: one line rewritten twice a second on a terminal; on a
-    pipe or a log file a new line every ``log_period_s`` (no \\r soup in CI logs)."""
+    pipe or a log file a new line every ``log_period_s`` (no \\r soup in CI logs).
+    With ``usable`` (the host's usable estimates and all its estimates while the ECU
+    applied corrections), the share so far: a long run whose loop does not close
+    shows it while it runs, not only at the end."""
 
     def __init__(self, total: int, enabled: bool, log_period_s: float = 10.0):
         self.total, self.enabled = total, enabled and total > 0
@@ -369,9 +372,12 @@ class Progress:
         self.t0 = time.monotonic()
         self._last = 0.0 if self.tty else self.t0
         self._shown = -1
+        self._usable: tuple[int, int] | None = None
 
-    def update(self, done: int, force: bool = False) -> None:
+    def update(self, done: int, force: bool = False,
+               usable: tuple[int, int] | None = None) -> None:
         now = time.monotonic()
+        usable = self._usable = usable if usable is not None else self._usable
         if not self.enabled or (not force and now - self._last < self.period):
             return
         if not self.tty and done == self._shown:
@@ -380,6 +386,8 @@ class Progress:
         rate = done / max(now - self.t0, 1e-9)
         eta = f"eta {(self.total - done) / rate:5.1f} s" if rate > 0 else "starting"
         line = f"  {done}/{self.total} cylinder-cycles  {rate:7.0f}/s  {eta} "
+        if usable is not None and usable[1]:
+            line += f" loop on: {100 * usable[0] / usable[1]:3.0f} % usable "
         sys.stderr.write(f"\r{line}" if self.tty else f"{line.rstrip()}\n")
         sys.stderr.flush()
 
@@ -604,7 +612,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
              for r in ROLES}
     runners = {r: NodeRunner(nodes[r], buses[r], time.monotonic, stop) for r in ROLES}
     gateway = Gateway(real_bus, channel, stop) if real_bus is not None else None
-    plant = nodes["plant"]
+    plant, host = nodes["plant"], nodes["host"]
     bar = Progress(plant.total, progress)
     monitor = RunStatus(status, status_period_s, nodes, buses) if status is not None else None
     pinned = contextlib.ExitStack()
@@ -618,7 +626,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     try:
         while threads["plant"].is_alive() and not stop.is_set():
             threads["plant"].join(0.25)
-            bar.update(plant.published)
+            bar.update(plant.published, usable=(host.applied_ok, host.applied_estimates))
             if monitor is not None:
                 monitor.poll(time.monotonic())
             if time.monotonic() - t0 > timeout_s:
@@ -1288,13 +1296,15 @@ CONTROL_COLUMNS = ("cycle", "cylinder", "misfire", "ppp_true_deg", "ppp_ref_deg"
                    "ppp_ref_used_deg", "spark_advance_deg", "controller_on")
 
 
-def control_figures(cycles_csv: Path) -> dict:
-    """Step response and settled-window figures per cylinder (pc_host.analysis)."""
+def control_figures(cycles_csv: Path | dict) -> dict:
+    """Step response and settled-window figures per cylinder (pc_host.analysis), from
+    cycles.csv or its columns as read."""
     import numpy as np
 
     from pc_host.analysis import read_cycles, step_metrics
 
-    c = read_cycles(cycles_csv, CONTROL_COLUMNS)  # column-wise, only these columns
+    c = (read_cycles(cycles_csv, CONTROL_COLUMNS) if isinstance(cycles_csv, Path)
+         else cycles_csv)  # column-wise, only these columns
     if not c:
         return {}
     out = {}
@@ -1310,7 +1320,14 @@ def control_figures(cycles_csv: Path) -> dict:
 
 def write_results(summary: dict, out_dir: Path, plots: bool) -> None:
     if (out_dir / "cycles.csv").exists() and summary["cycles"]:
-        summary["control"] = control_figures(out_dir / "cycles.csv")
+        from pc_host.analysis import HEALTH_COLUMNS, loop_health, read_cycles
+        from pc_host.loop_report import overall_effective
+
+        c = read_cycles(out_dir / "cycles.csv", CONTROL_COLUMNS + HEALTH_COLUMNS)
+        summary["control"] = control_figures(c)
+        summary["loop_health"] = loop_health(c)
+        # True: every cylinder's loop closed; None: the controller was never on
+        summary["closed_loop_effective"] = overall_effective(summary["loop_health"])
     tmp = out_dir / "summary.json.partial"
     from ionspark import jsonable
 
@@ -1414,6 +1431,10 @@ def cmd_run(args: argparse.Namespace):
             print(f"test cell: {waits['late_steps']} step(s) late, {waits['step_timeouts']} "
                   f"wait(s) for it timed out ({waits['step_holds']} in all): a change landed "
                   f"after its cycle", file=sys.stderr)
+    from pc_host.loop_report import warnings
+
+    for warning in warnings(summary.get("loop_health", {})):  # even with --quiet and --json
+        print(f"ionspark run: warning: {warning}", file=sys.stderr)
     if not summary["complete"]:
         why = "; ".join([f"{k}: {v}" for k, v in summary["errors"].items()]
                         + list(summary["incomplete"].values())
