@@ -18,7 +18,7 @@ import numpy as np
 
 from ecu.base_map import BaseMap
 
-DEFAULT_RPM = (1000, 1500, 2000, 2500, 3000, 3500, 4000, 5000, 6000)
+DEFAULT_RPM = (1000, 1500, 2000, 2500, 3000, 3500, 4000, 5000, 6000, 7000)
 DEFAULT_MAP_KPA = (30, 40, 50, 60, 70, 80, 100)
 DEFAULT_MARGIN_DEG = 2.0
 # Retard from MBT: 0 is the MBT map itself; beyond ~15 deg the work is lost
