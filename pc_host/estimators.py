@@ -97,7 +97,9 @@ class PostFlamePrior:
     flame-front peak is narrower, a noise plateau wider). ``delay_ratio_min``:
     the post flame follows the pressure peak, which comes at least twice as
     long after the spark as the first flame-front peak; a second flame-front
-    peak comes 1.4-2.1 times as long after it. ``edge_max``: a lone mode (flame
+    peak comes 1.4-2.1 (``second_ratio_max``) times as long after it, so where
+    the ignition window can hide the first peak, the one found may be the
+    second and the bound is divided by that ratio. ``edge_max``: a lone mode (flame
     front inside the ignition window) must rise after the window; if the
     current at the window end is above this fraction of the peak, the mode is
     what is left of a flame front, falling from there. (At 6500 rpm the
@@ -121,6 +123,7 @@ class PostFlamePrior:
     edge_max: float = 0.97
     lone_window_min_deg: float = 15.0
     ppp_min_deg: float = 3.0
+    second_ratio_max: float = 2.1
 
 
 class Estimate(NamedTuple):
@@ -362,12 +365,22 @@ def _misfire_scan(theta, i0, ks, sd, charge, base, z, frac, fixed, expected, min
 
 
 @njit(cache=True)
-def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min):
+def _delay_ratio(prior, lone_ok):
+    """The post flame's least delay after the spark, in multiples of the
+    flame-front peak's found in class 1: where the ignition window can hide
+    the first peak, the one found may be the second, which comes up to
+    ``second_ratio_max`` times as late."""
+    return prior[4] / prior[7] if lone_ok else prior[4]
+
+
+@njit(cache=True)
+def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min, lone_ok):
     """(status code, PPP, fit) of a fired cycle from the corrected kernel's
     row ``r``: :meth:`KullbackCorrected._estimate` and :meth:`Estimator._status`,
     the same IEEE operations. ``prior``: the :class:`PostFlamePrior` fields
     as (snr_min, q_min, top_sd lo, top_sd hi, delay_ratio_min, edge_max,
-    ppp_min_deg)."""
+    ppp_min_deg, second_ratio_max); ``lone_ok``: the window can hide the first
+    flame-front peak."""
     ppp, fit = r[0], r[15]
     if not math.isfinite(ppp):  # no admissible split: flame front only
         return NO_POST_FLAME, np.nan, np.nan
@@ -379,7 +392,7 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min):
              and prior[2] <= r[12] <= prior[3]
              and (not lone or r[14] <= prior[5])
              and (lone or not math.isfinite(ff) or ff <= ig
-                  or ppp - ig >= prior[4] * (ff - ig)))
+                  or ppp - ig >= _delay_ratio(prior, lone_ok) * (ff - ig)))
     if not found or ppp < prior[6]:
         return NO_POST_FLAME, ppp, fit
     if not theta[i0] - 1.0 <= ppp <= theta[theta.shape[0] - 1]:
@@ -427,7 +440,7 @@ def _corrected_batch(theta, ion, sa, rpm, extra, floor, uniform, params, prior, 
         kb.kullback_corrected_kernel(theta, yc, k, sd, lone_ok, params, uniform, w, trace, tmp,
                                      out)
         code[c], ppp[c], fit[c] = _corrected_status(theta, k, sa[c], out, params[0], prior,
-                                                    fit_min)
+                                                    fit_min, lone_ok)
     return count, head
 
 
@@ -643,11 +656,20 @@ class Estimator(ABC):
         return window + cyc.spark_advance_deg >= self.prior.lone_window_min_deg
 
     def _delay_ok(self, cyc: Cycle, ppp: float, flame_front_deg: float) -> bool:
-        """PostFlamePrior.delay_ratio_min; True when the flame front is unknown."""
+        """PostFlamePrior.delay_ratio_min (see :func:`_delay_ratio`); True when
+        the flame front is unknown."""
         ig = -cyc.spark_advance_deg
         if not math.isfinite(flame_front_deg) or flame_front_deg <= ig:
             return True
-        return ppp - ig >= self.prior.delay_ratio_min * (flame_front_deg - ig)
+        return ppp - ig >= float(_delay_ratio(self._prior_vector(), self._lone_ok(cyc))) * (
+            flame_front_deg - ig)
+
+    def _prior_vector(self) -> np.ndarray:
+        """The :class:`PostFlamePrior` as the kernels take it."""
+        pr = self.prior
+        return np.array([pr.snr_min, pr.q_min, pr.top_sd_deg[0], pr.top_sd_deg[1],
+                         pr.delay_ratio_min, pr.edge_max, pr.ppp_min_deg,
+                         pr.second_ratio_max], dtype=float)
 
 
 def _per_row(x, rows: int) -> np.ndarray:
@@ -742,8 +764,7 @@ class KullbackCorrected(Estimator):
         """The whole batch in one compiled pass (:func:`_corrected_batch`)."""
         rows = ion.shape[0]
         pr = self.prior
-        prior = np.array([pr.snr_min, pr.q_min, pr.top_sd_deg[0], pr.top_sd_deg[1],
-                          pr.delay_ratio_min, pr.edge_max, pr.ppp_min_deg], dtype=float)
+        prior = self._prior_vector()
         ring, count = self._history_ring(rows)
         ppp, code, fit = np.empty(rows), np.empty(rows, dtype=np.int8), np.empty(rows)
         count, head = _corrected_batch(
