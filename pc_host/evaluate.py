@@ -60,15 +60,18 @@ Progress = Callable[[str], None]
 def simulate_buffers(points: Sequence[tuple[float, float]], spark_advances: Sequence[float],
                      cycles_per_point: int, seed: int = 1, preset: str = "saab",
                      cylinders: int = 1, misfire_every: int = 0,
-                     progress: Progress | None = None) -> Buffers:
+                     progress: Progress | None = None, ion_sense=None) -> Buffers:
     """Plant buffers: for each (rpm, kPa) of ``points``, ``cycles_per_point``
     cycles at each spark advance in turn, the cylinders firing in turn (cycle
     counter per cylinder). Every ``misfire_every``-th cycle of a cylinder is a
-    spark that lights nothing, as the plant node makes one. Raises ValueError
-    outside the model's range."""
+    spark that lights nothing, as the plant node makes one. ``ion_sense``
+    (a :class:`plant.ion_sense.IonSenseParams`) gives each cylinder's ion
+    channel that offset and drift; None, none. Raises ValueError outside the
+    model's range."""
     from dataclasses import replace
 
     from plant.engine import EngineConfig, check_inputs, run_cycle
+    from plant.ion_sense import IonOffsetDrift
     from plant.measurement import adc_scales_from_dbc, measure_cycle
 
     if cycles_per_point < 1 or cylinders < 1 or misfire_every < 0:
@@ -78,6 +81,9 @@ def simulate_buffers(points: Sequence[tuple[float, float]], spark_advances: Sequ
     scales = adc_scales_from_dbc()
     cols: dict[str, list] = {k: [] for k in ("cycle", "sa", "rpm", "map", "cyl", "ppp", "ion")}
     count = [0] * cylinders
+    drift_rng = np.random.default_rng([seed, 1])
+    drift = [None if ion_sense is None else IonOffsetDrift(ion_sense, drift_rng)
+             for _ in range(cylinders)]
     for j, (rpm, map_kpa) in enumerate(points):
         for sa in spark_advances:
             check_inputs(rpm, map_kpa, sa)
@@ -93,7 +99,8 @@ def simulate_buffers(points: Sequence[tuple[float, float]], spark_advances: Sequ
                 cyc = run_cycle(cfg, None if misfire else float(sa), rng)
                 if misfire:  # the spark fired (spike, ringing), nothing burned
                     cyc = replace(cyc, trace=replace(cyc.trace, ignition_deg=-float(sa)))
-                ch = measure_cycle(cyc, rng, scales, burned=not misfire)
+                offset = 0.0 if drift[c] is None else drift[c].advance(120.0 / rpm)
+                ch = measure_cycle(cyc, rng, scales, burned=not misfire, ion_offset_ua=offset)
                 for key, v in (("cycle", count[c]), ("sa", sa), ("rpm", rpm), ("map", map_kpa),
                                ("cyl", c + 1), ("ppp", cyc.result.ppp_deg),
                                ("ion", ch.ion_adc_ua)):

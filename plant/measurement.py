@@ -101,7 +101,7 @@ def _counts(values, lsb, offset, max_count, out):
 
 @njit(cache=True, error_model="numpy")
 def _daq_chain(theta, p, temp, gamma, daq_theta, ion_noise, spark_deg, rpm, combustion, dtd,
-               sh, pp, sensor_z, offset_pa, chain):
+               sh, pp, sensor_z, offset_pa, chain, ion_offset_ua):
     """The whole per-cycle chain of :func:`measure_cycle` in one call (it was a
     dozen small numpy calls, each costing more in dispatch than in arithmetic):
     resample p, T, gamma at the trigger angles, the ion kernel there, the
@@ -109,7 +109,8 @@ def _daq_chain(theta, p, temp, gamma, daq_theta, ion_noise, spark_deg, rpm, comb
     operations in the same order as the numpy chain, so the same numbers.
 
     ``sensor_z`` are the sensor's :func:`plant.sensors.sensor_normals` (their
-    offset already scaled to ``offset_pa``), ``chain`` is :func:`_chain_vector`.
+    offset already scaled to ``offset_pa``), ``chain`` is :func:`_chain_vector`,
+    ``ion_offset_ua`` the ion-sense circuit's offset this cycle.
     Returns (status, ion uA, ion counts, measured pressure Pa, pressure counts);
     status not _OK: nothing else is valid.
     """
@@ -128,7 +129,8 @@ def _daq_chain(theta, p, temp, gamma, daq_theta, ion_noise, spark_deg, rpm, comb
     comps = np.empty((5, n))
     _ion_kernel(daq_theta, p_daq, temp_daq, gamma_daq, ion_noise, spark_deg, rpm, combustion,
                 dtd, sh, pp, comps)
-    ion[:] = comps[4]
+    for k in range(n):  # the ion-sense circuit's DC offset (plant.ion_sense)
+        ion[k] = comps[4, k] + ion_offset_ua
     tau_c_s = chain[_C_TAU]
     step = math.nan
     if not math.isnan(tau_c_s):
@@ -178,8 +180,12 @@ def measure_cycle(
     ion_params: IonModelParams = DEFAULT_ION_PARAMS,
     sensor: PressureSensorParams | None = None,
     burned: bool = True,
+    ion_offset_ua: float = 0.0,
 ) -> SampledChannels:
     """Sample one cycle like the DAQ: 128 samples 1 deg apart from 33 deg BTDC.
+
+    ``ion_offset_ua`` is the ion-sense circuit's DC offset this cycle
+    (:class:`plant.ion_sense.IonOffsetDrift`), added to every ion sample.
 
     ``burned=False`` (or a motored trace with an ignition angle) is a spark
     that lit nothing: ignition spike and ringing, no ions.
@@ -207,7 +213,8 @@ def measure_cycle(
         DAQ_THETA_DEG, noise if with_noise else _NO_NOISE,
         float(ignition) if spark else math.nan, float(tr.rpm), combustion,
         float(dtd) if combustion else math.nan, sh, pack_params(ion_params),
-        z, sensor_offset_pa(z, sensor), _chain_vector(sensor, ion_scale, p_scale))
+        z, sensor_offset_pa(z, sensor), _chain_vector(sensor, ion_scale, p_scale),
+        float(ion_offset_ua))
     if status != _OK:
         _raise(status, theta)
     return SampledChannels(
@@ -239,6 +246,7 @@ def measure_cycle_reference(
     ion_params: IonModelParams = DEFAULT_ION_PARAMS,
     sensor: PressureSensorParams | None = None,
     burned: bool = True,
+    ion_offset_ua: float = 0.0,
 ) -> SampledChannels:
     """:func:`measure_cycle` written with the modules' functions, one numpy call
     per step: the definition the fused kernel is tested against."""
@@ -253,7 +261,7 @@ def measure_cycle_reference(
     ion = ion_current_ua(DAQ_THETA_DEG, p_daq, _resample(theta, tr.temperature_k),
                          _resample(theta, tr.gamma), ignition, tr.rpm,
                          None if r.misfire else r.dtd_deg, shape, ion_params,
-                         burned=burned)
+                         burned=burned) + ion_offset_ua
     p_meas = _resample(theta, measure_pressure(theta, tr.pressure_pa, tr.rpm, sensor, rng))
     return SampledChannels(
         theta_deg=DAQ_THETA_DEG,

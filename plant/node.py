@@ -34,6 +34,7 @@ import numpy as np
 from dbc import extend_next_cycle, segment_buffer
 from dbc.runtime import NodeBase, Timers
 from plant.engine import EngineConfig, check_inputs, run_cycle
+from plant.ion_sense import IonOffsetDrift, IonSenseParams
 from plant.measurement import measure_cycle
 from plant.params import EngineGeometry, engine_of, parse_firing_order
 
@@ -72,6 +73,10 @@ class PlantNodeConfig:
     seed: int = 0
     cylinder_spread: float = 0.0  # relative burn-rate / heat-transfer spread
     misfire_probability: float = 0.0  # a spark that lights nothing
+    # the ion-sense circuit's DC offset and slow drift, per cylinder (plant.ion_sense)
+    ion_offset_ua: float = IonSenseParams.dc_offset_ua
+    ion_drift_ua: float = IonSenseParams.drift_sd_ua
+    ion_drift_tau_s: float = IonSenseParams.drift_tau_s
     # Lockstep waits. A peer that has not answered in this long is taken as
     # dead (counted, and the run goes on); generous, because a loaded machine
     # can stall a healthy thread for a second and a timeout costs the
@@ -87,6 +92,9 @@ class PlantNodeConfig:
         (:class:`plant.params.FiringOrderError` if that is not a permutation of them)."""
         order = parse_firing_order(self.firing_order) if self.firing_order else None
         return engine_of(self.cylinders, order)
+
+    def ion_sense(self) -> IonSenseParams:
+        return IonSenseParams(self.ion_offset_ua, self.ion_drift_ua, self.ion_drift_tau_s)
 
     def monitored_cylinders(self) -> tuple[int, ...]:
         """The cylinders the plant simulates and publishes, in firing order: all of
@@ -124,6 +132,10 @@ class PlantNodeConfig:
             raise ValueError("plant: cylinder_spread must be within 0..0.3")
         if self.seed < 0:
             raise ValueError("plant: seed must be 0 or more")
+        try:
+            self.ion_sense().validate()
+        except ValueError as exc:
+            raise ValueError(f"plant: {exc}") from None
         from plant.params import PRESETS
 
         if self.preset not in PRESETS:
@@ -171,6 +183,10 @@ class PlantNode(NodeBase):
         seeds = np.random.SeedSequence(config.seed).spawn(len(self.monitored))
         self.rng = {c: np.random.default_rng(s) for c, s in zip(self.monitored, seeds,
                                                                 strict=True)}
+        # each circuit's drift on a generator of its own (every other draw unchanged)
+        drift_seeds = np.random.SeedSequence([config.seed, 1]).spawn(len(self.monitored))
+        self.ion_offset = {c: IonOffsetDrift(config.ion_sense(), np.random.default_rng(s))
+                           for c, s in zip(self.monitored, drift_seeds, strict=True)}
         self.rpm, self.map_kpa, self.water = config.rpm, config.map_kpa, config.water
         self._engines: dict[tuple, EngineConfig] = {}  # see _cylinder_engine
         self.pending: list[tuple[int, dict]] = []  # (from_cycle, changes)
@@ -426,7 +442,9 @@ class PlantNode(NodeBase):
         if sa is not None and not burned:
             # the spark fired but nothing burned: the ECU's spark is still known
             cycle = replace(cycle, trace=replace(cycle.trace, ignition_deg=-sa))
-        channels = measure_cycle(cycle, rng, burned=burned)
+        # one engine cycle (720 deg) since this cylinder's last combustion
+        offset = self.ion_offset[ev.cylinder].advance(120.0 / self.rpm)
+        channels = measure_cycle(cycle, rng, burned=burned, ion_offset_ua=offset)
         r = cycle.result
         self.misfires += r.misfire
         self.published += 1
