@@ -113,7 +113,14 @@ class PostFlamePrior:
     (before it, compression and combustion both raise the pressure), and in
     the thesis's spark sweep from 35 to 4 deg BTDC no earlier than 7 deg ATDC
     (Publ. 3 Sec. 5); a mode peaking before this angle is a flame-front peak
-    just after a long ignition window.
+    just after a long ignition window. ``ppp_delay_min_deg``: the pressure
+    peak comes after the flame development (10 % burned, at least 16 deg after
+    the spark on the thesis's engine, Publ. 7 Fig. 15) and a good part of the
+    rapid burn (13-38 deg there); a mode peaking sooner after the spark is a
+    flame-front peak (the second one of a double flame front, when the post
+    flame is missing). At 20 deg it removed every such outlier on plant
+    cycles at 1000-6500 rpm and cost no fired cycle's estimate; 24 deg cost
+    fast full-load burns at 1000 rpm 6 % of theirs.
     """
 
     snr_min: float = 6.0
@@ -124,6 +131,7 @@ class PostFlamePrior:
     lone_window_min_deg: float = 15.0
     ppp_min_deg: float = 3.0
     second_ratio_max: float = 2.1
+    ppp_delay_min_deg: float = 20.0
 
 
 class Estimate(NamedTuple):
@@ -379,7 +387,7 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min, lone_ok):
     row ``r``: :meth:`KullbackCorrected._estimate` and :meth:`Estimator._status`,
     the same IEEE operations. ``prior``: the :class:`PostFlamePrior` fields
     as (snr_min, q_min, top_sd lo, top_sd hi, delay_ratio_min, edge_max,
-    ppp_min_deg, second_ratio_max); ``lone_ok``: the window can hide the first
+    ppp_min_deg, second_ratio_max, ppp_delay_min_deg); ``lone_ok``: the window can hide the first
     flame-front peak."""
     ppp, fit = r[0], r[15]
     if not math.isfinite(ppp):  # no admissible split: flame front only
@@ -393,7 +401,7 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min, lone_ok):
              and (not lone or r[14] <= prior[5])
              and (lone or not math.isfinite(ff) or ff <= ig
                   or ppp - ig >= _delay_ratio(prior, lone_ok) * (ff - ig)))
-    if not found or ppp < prior[6]:
+    if not found or ppp < prior[6] or ppp - ig < prior[8]:
         return NO_POST_FLAME, ppp, fit
     if not theta[i0] - 1.0 <= ppp <= theta[theta.shape[0] - 1]:
         return FAILED, np.nan, fit
@@ -545,7 +553,8 @@ class Estimator(ABC):
 
     def _status(self, cyc: Cycle, ppp: float, fit: float, post_flame: bool) -> Estimate:
         th = cyc.theta_deg
-        if not post_flame or ppp < self.prior.ppp_min_deg:  # a current, but no post flame
+        if (not post_flame or ppp < self.prior.ppp_min_deg  # a current, but no post flame
+                or ppp + cyc.spark_advance_deg < self.prior.ppp_delay_min_deg):
             return Estimate(ppp, "no_post_flame", fit)
         if not (math.isfinite(ppp) and th[cyc.i0] - 1.0 <= ppp <= th[-1]):
             return Estimate(math.nan, "failed", fit)
@@ -669,7 +678,7 @@ class Estimator(ABC):
         pr = self.prior
         return np.array([pr.snr_min, pr.q_min, pr.top_sd_deg[0], pr.top_sd_deg[1],
                          pr.delay_ratio_min, pr.edge_max, pr.ppp_min_deg,
-                         pr.second_ratio_max], dtype=float)
+                         pr.second_ratio_max, pr.ppp_delay_min_deg], dtype=float)
 
 
 def _per_row(x, rows: int) -> np.ndarray:

@@ -8,14 +8,18 @@ that misses its goals without a rule against it shows up as a defect:
 * ``ringing``: the host zeroes the ion current up to the end of the ignition
   phase, theta_end = theta_st + 8 deg * n / 1500 rpm (Publ. 2 Sec. 2.2 eq. 1,
   :func:`pc_host.window.ignition_window_end_deg`) plus its one-sample margin.
-  At MBT spark and high speed that end moves past the rise of the post-flame
-  hump (which follows the pressure, Publ. 1 eq. 1, centred near the PPP). When
-  the window ends later than the hump's half-height point on its rising side,
-  the Kullback estimator (Publ. 2 Sec. 5) sees at most the falling half of the
-  post-flame mode and no flame-front mode: its mu2 is biased late, the
-  threshold scan has one mode to split, and the charge the misfire test counts
-  is mostly gone. No estimate of the PPP the loop can hold is left, so every
-  goal is out of reach.
+  At MBT spark and high speed that end moves up the rise of the post-flame
+  hump (which follows the pressure, Publ. 1 eq. 1, centred near the PPP). The
+  estimator places the PPP at the vertex of a log-parabola through the hump's
+  top, the samples above ``vertex_frac`` (75 %) of its peak
+  (:mod:`pc_host.kullback`), and takes a lone mode for a post flame only when
+  it rises after the window. The parabola needs samples on both sides of the
+  peak: when the window ends less than ``PEAK_MARGIN_DEG`` (two DAQ samples)
+  before the peak, the rising side is gone and what is left is the falling
+  flank, whose location is biased late and which cannot be told from a flame
+  front's decay. No estimate of the PPP the loop can hold is left, so every
+  goal is out of reach. (The angle where the rise passes ``vertex_frac`` is
+  reported beside it: between the two, fewer cycles show enough of the top.)
 * ``post_flame``: a weak or missing post-flame hump (Publ. 1 Sec. 5: "no
   visible peak" in some cycles, more at low load) has the probability
   :func:`plant.ion.postflame_weak_probability` of the cycle's peak pressure.
@@ -40,6 +44,7 @@ import numpy as np
 from pc_host.range_goals import GOAL_NAMES, OK_SHARE_MIN
 
 #: the rules' letters in the table and the heat map
+PEAK_MARGIN_DEG = 2.0  # samples of the rising side the vertex fit needs (1 deg apart)
 RULE_LETTER = {"ringing": "R", "post_flame": "P", "clamp": "C"}
 
 
@@ -59,7 +64,7 @@ class PointPhysics:
     postflame_weak_probability: float
     window_end_deg: float  # deg ATDC, the host's window (eq. 1 + margin) at MBT spark
     postflame_peak_deg: float  # deg ATDC, the deterministic post-flame hump's maximum
-    postflame_half_rise_deg: float  # deg ATDC, where its rise passes half the maximum
+    postflame_top_rise_deg: float  # deg ATDC, where its rise passes vertex_frac of the peak
     base_spark_deg: float  # the ECU's detuned base map at this point, deg BTDC
     spark_reach_deg: tuple[float, float]  # the sparks the loop can command, deg BTDC
 
@@ -73,8 +78,10 @@ def nominal_engine(rpm: float, map_kpa: float, preset: str = "saab"):
 
 
 def postflame_rise(engine, spark_advance_deg: float) -> tuple[float, float]:
-    """(peak angle, half-height angle on its rising side) of the post-flame hump of
-    the deterministic cycle at ``spark_advance_deg``, on the solver's fine grid."""
+    """(peak angle, angle where its rising side passes ``vertex_frac`` of the
+    peak) of the post-flame hump of the deterministic cycle at
+    ``spark_advance_deg``, on the solver's fine grid."""
+    from pc_host.kullback import CORR_PARAMS
     from plant.engine import MBT_STEP_DEG, run_cycle
     from plant.ion import deterministic_shape, ion_components_ua
 
@@ -88,14 +95,15 @@ def postflame_rise(engine, spark_advance_deg: float) -> tuple[float, float]:
         raise FeasibilityError(f"no post-flame hump at {engine.operating_point.rpm:g} rpm, "
                                f"{engine.operating_point.map_kpa:g} kPa")
     k = int(np.argmax(hump))
-    below = np.flatnonzero(hump[:k] < 0.5 * hump[k])
+    level = CORR_PARAMS["vertex_frac"] * hump[k]
+    below = np.flatnonzero(hump[:k] < level)
     j = int(below[-1]) if below.size else 0
     theta = tr.theta_deg
-    # linear interpolation between the last sample below half height and the next
+    # linear interpolation between the last sample below the level and the next
     y0, y1 = hump[j], hump[j + 1]
-    half = theta[j] + (0.5 * hump[k] - y0) / (y1 - y0) * (theta[j + 1] - theta[j]) \
+    rise = theta[j] + (level - y0) / (y1 - y0) * (theta[j + 1] - theta[j]) \
         if y1 > y0 else theta[j]
-    return float(theta[k]), float(half)
+    return float(theta[k]), float(rise)
 
 
 def point_physics(rpm: float, map_kpa: float, base_offset_deg: float,
@@ -110,7 +118,7 @@ def point_physics(rpm: float, map_kpa: float, base_offset_deg: float,
     engine = nominal_engine(rpm, map_kpa, preset)
     try:
         best = mbt(engine)
-        peak, half = postflame_rise(engine, best.spark_advance_deg)
+        peak, rise = postflame_rise(engine, best.spark_advance_deg)
     except ModelRangeError as exc:
         raise FeasibilityError(f"{rpm:g} rpm, {map_kpa:g} kPa: {exc}") from None
     ecu = EcuConfig()
@@ -122,7 +130,7 @@ def point_physics(rpm: float, map_kpa: float, base_offset_deg: float,
         mbt_ppp_deg=best.ppp_deg, pmax_bar=best.pmax_bar,
         postflame_weak_probability=postflame_weak_probability(best.pmax_bar * 1e5),
         window_end_deg=ignition_window_end_deg(best.spark_advance_deg, rpm) + DEFAULT_EXTRA_DEG,
-        postflame_peak_deg=peak, postflame_half_rise_deg=half,
+        postflame_peak_deg=peak, postflame_top_rise_deg=rise,
         base_spark_deg=base, spark_reach_deg=reach)
 
 
@@ -131,14 +139,14 @@ def feasibility(phys: PointPhysics) -> dict:
     goal), ``reasons`` (rule, goals it rules out, why in one sentence) and the
     physics they were decided on."""
     reasons = []
-    if phys.window_end_deg >= phys.postflame_half_rise_deg:
+    if phys.window_end_deg > phys.postflame_peak_deg - PEAK_MARGIN_DEG:
         reasons.append({
             "rule": "ringing", "goals": list(GOAL_NAMES),
             "why": (f"the ignition-ringing window ends at {phys.window_end_deg:.1f} deg ATDC "
-                    f"(spark {-phys.mbt_sa_deg:.1f} + 8 deg x {phys.rpm:g}/1500 + 1), after the "
-                    f"post-flame hump's half-height rise at {phys.postflame_half_rise_deg:.1f} "
-                    f"deg (peak {phys.postflame_peak_deg:.1f}, MBT PPP "
-                    f"{phys.mbt_ppp_deg:.1f}): no PPP estimate is left to close the loop on")})
+                    f"(spark {-phys.mbt_sa_deg:.1f} + 8 deg x {phys.rpm:g}/1500 + 1), less than "
+                    f"{PEAK_MARGIN_DEG:g} deg before the post-flame peak at "
+                    f"{phys.postflame_peak_deg:.1f} deg (MBT PPP {phys.mbt_ppp_deg:.1f}): the "
+                    "rising side of the hump, which locates the PPP, is cut")})
     ceiling = 1.0 - phys.postflame_weak_probability
     if ceiling < OK_SHARE_MIN:
         reasons.append({

@@ -112,7 +112,7 @@ def test_window_and_post_flame_follow_the_physics():
     """The window end is eq. 1 at the MBT spark (plus the host's margin), the
     post-flame hump rises to its peak near the MBT PPP, its weak share is the
     ion model's at the MBT cycle's peak pressure, and the ringing rule fires
-    exactly when the window ends past the hump's half-height rise."""
+    exactly when the window ends less than two samples before the hump's peak."""
     from pc_host.window import DEFAULT_EXTRA_DEG, ignition_window_end_deg
     from plant.ion import postflame_weak_probability
 
@@ -120,26 +120,27 @@ def test_window_and_post_flame_follow_the_physics():
     for p in (slow, fast):
         assert p.window_end_deg == pytest.approx(
             ignition_window_end_deg(p.mbt_sa_deg, p.rpm) + DEFAULT_EXTRA_DEG)
-        assert p.postflame_half_rise_deg < p.postflame_peak_deg
+        assert p.postflame_top_rise_deg < p.postflame_peak_deg
         assert abs(p.postflame_peak_deg - p.mbt_ppp_deg) < 3.0
         assert p.postflame_weak_probability == pytest.approx(
             postflame_weak_probability(p.pmax_bar * 1e5))
     for p in (slow, fast):
         rules = {r["rule"] for r in feasibility(p)["reasons"]}
-        assert ("ringing" in rules) == (p.window_end_deg >= p.postflame_half_rise_deg)
+        assert ("ringing" in rules) == (p.window_end_deg > p.postflame_peak_deg - 2.0)
 
 
 def _physics(**changes) -> PointPhysics:
     base = PointPhysics(rpm=3000.0, map_kpa=80.0, mbt_sa_deg=20.0, mbt_ppp_deg=14.0,
                         pmax_bar=40.0, postflame_weak_probability=0.05, window_end_deg=-4.0,
-                        postflame_peak_deg=14.0, postflame_half_rise_deg=6.0,
+                        postflame_peak_deg=14.0, postflame_top_rise_deg=6.0,
                         base_spark_deg=14.0, spark_reach_deg=(-1.0, 29.0))
     return replace(base, **changes)
 
 
 def test_rules_fire_on_their_own_physics_only():
     assert feasibility(_physics())["feasible"]
-    ring = feasibility(_physics(window_end_deg=6.5))
+    assert feasibility(_physics(window_end_deg=11.5))["feasible"]  # 2.5 deg before the peak
+    ring = feasibility(_physics(window_end_deg=12.5))
     assert [r["rule"] for r in ring["reasons"]] == ["ringing"]
     assert ruled_out(ring) == set(GOAL_NAMES)
     weak = 1.0 - OK_SHARE_MIN + 0.01
