@@ -18,7 +18,9 @@ no longer follows the engine. The state makes that visible (HostCorrection's
   ``after`` cycles without a usable ion estimate feeds its cylinder pressure
   back instead, so a test cell with pressure sensors keeps a closed loop where
   ion sensing cannot work. The ion estimator keeps running; after ``after``
-  usable ion estimates in a row the cylinder returns to the ion current.
+  usable ion estimates in a row the cylinder returns to the ion current. Only
+  a cylinder whose pressure buffers come falls back (``pressure_available``:
+  a test cell may have a pressure sensor on one cylinder only); the others hold.
 """
 
 from __future__ import annotations
@@ -54,10 +56,11 @@ class LoopStates:
         return cyl is not None and cyl.on_pressure
 
     def update(self, cylinder: int, ion_usable: bool, applied: bool,
-               pressure_selected: bool = False) -> str:
+               pressure_selected: bool = False, pressure_available: bool = True) -> str:
         """The state of this cycle, after its ion estimate (``ion_usable``), with the
-        ECU applying corrections (``applied``) or not, and the test cell's
-        pressure-feedback mode selected or not. Counted per cylinder."""
+        ECU applying corrections (``applied``) or not, the test cell's
+        pressure-feedback mode selected or not, and the cylinder's pressure
+        buffers coming or not. Counted per cylinder."""
         cyl = self._cylinders.setdefault(cylinder, _Cylinder())
         fed_pressure = cyl.on_pressure  # what this cycle's correction came from
         if ion_usable:
@@ -75,10 +78,10 @@ class LoopStates:
         else:
             state = "closed"
         if self.fallback == "pressure":  # from the next cycle on
-            if cyl.unusable_run >= self.after:
-                cyl.on_pressure = True
-            elif cyl.usable_run >= self.after:
+            if not pressure_available or cyl.usable_run >= self.after:
                 cyl.on_pressure = False
+            elif cyl.unusable_run >= self.after:
+                cyl.on_pressure = True
         self.counts.setdefault(cylinder, Counter())[state] += 1
         return state
 

@@ -132,6 +132,7 @@ class HostNode(NodeBase):
         self.last_cycle: dict[int, int] = {}
         self.applied: dict[int, float] = {}  # the correction each cylinder's ECU last applied
         self.loops = LoopStates(config.fallback, config.fallback_after_cycles)
+        self.pressure_seen: set[int] = set()  # cylinders whose pressure buffers come
         # estimates while the ECU applied corrections, and the usable ones (progress line)
         self.applied_estimates = self.applied_ok = 0
         self._bits = self.rx.contract.cycle_signal(self.rx.contract.message("EcuSpark")).length
@@ -175,6 +176,7 @@ class HostNode(NodeBase):
                 cyc.ion, cyc.angles = buf.physical(), buf.angles
             else:
                 cyc.pressure_pa = buf.physical() * PA_PER_BAR
+                self.pressure_seen.add(buf.cylinder)
                 self._validate(cyc, buf.angles)
             return self._maybe_answer(cyc, t_rx)
         rx = self.rx.check(msg)
@@ -311,7 +313,8 @@ class HostNode(NodeBase):
         closed_loop = (cyc.spark is not None and bool(cyc.spark["ClosedLoop"])
                        and not cyc.spark["Fallback"])
         loop_state = self.loops.update(cyc.cylinder, cyc.extra.get("ion_usable", False),
-                                       closed_loop, pressure_selected=self.feedback == "pressure")
+                                       closed_loop, pressure_selected=self.feedback == "pressure",
+                                       pressure_available=cyc.cylinder in self.pressure_seen)
         if closed_loop:
             self.applied_estimates += 1
             self.applied_ok += ok

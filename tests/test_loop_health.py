@@ -259,3 +259,19 @@ def test_a_text_column_keeps_one_object_per_distinct_value(tmp_path):
     status = read_cycles(path)["estimate_status"]
     assert list(status[:3]) == ["misfire", "ok", "ok"]
     assert len({id(v) for v in status}) == 2  # 8 bytes a row, not a str object each
+
+
+def test_only_a_cylinder_with_a_pressure_sensor_falls_back(tmp_path, capsys, dead_ion_sensor):
+    """Two cylinders, the pressure sensor on the first: it falls back, the other holds
+    (and the run is not slowed by waits for pressure buffers that never come)."""
+    toml = f'\n[host]\nestimator = "{dead_ion_sensor}"\nfallback = "pressure"\n'
+    code, summary, err, c = run_cli(tmp_path, capsys, toml, "--cycles", "200",
+                                    "--cylinders", "2", "--pressure-cylinders", "1")
+    health = summary["loop_health"]
+    assert code == 0 and summary["complete"] and summary["closed_loop_effective"] is False
+    assert health["cylinder_1"]["loop_state_counts"] == {"pressure_fallback": 100}
+    assert health["cylinder_1"]["closed_loop_effective"] is True
+    assert health["cylinder_2"]["loop_state_counts"] == {"holding": 100}
+    assert summary["nodes"]["host"]["status"].get("incomplete_buffer", 0) == 0
+    assert [line.split(": ")[2] for line in err] == [
+        "the loop did not close on cylinder 2", "ion estimates unusable on cylinder 1"]

@@ -96,3 +96,13 @@ def test_the_fallback_line():
                             "feedback in 95 % of the last 100 cycles")
     assert warnings(h) == [fell_back(h)]
     assert warnings({"cylinder_2": health(1.0, states={"closed": 100})}) == []
+
+
+def test_no_fallback_where_no_pressure_comes():
+    loops = LoopStates("pressure", after=2)
+    states = [loops.update(1, False, True, pressure_available=False) for _ in range(4)]
+    assert states == ["closed", "holding", "holding", "holding"] and not loops.on_pressure(1)
+    loops.update(1, False, True)  # its pressure arrives: from the next cycle on
+    assert loops.on_pressure(1)
+    loops.update(1, False, True, pressure_available=False)  # and stops: back to holding
+    assert not loops.on_pressure(1)
