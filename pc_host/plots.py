@@ -113,8 +113,8 @@ def _draw(axes, c: dict[str, np.ndarray]) -> None:
     for ax in axes:
         _spans(ax, cyc, c["controller_on"] == 0, "k", "controller off")
         _spans(ax, cyc, c["water_on"] == 1, "tab:blue", "water on")
-        for state, (color, label) in STRETCHES.items():
-            _spans(ax, cyc, stretches[state], color, label, alpha=0.25)
+        for name, (color, label) in STRETCHES.items():
+            _spans(ax, cyc, stretches[name], color, label, alpha=0.25)
 
 
 def _ppp_limits(ax, c: dict[str, np.ndarray]) -> None:
