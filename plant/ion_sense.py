@@ -38,18 +38,22 @@ class IonSenseParams:
     drift_sd_ua: float = 0.18
     drift_tau_s: float = 30.0
 
-    def validate(self) -> None:
-        for name in ("dc_offset_ua", "drift_sd_ua", "drift_tau_s"):
-            value = getattr(self, name)
+    def validate(self, names: dict[str, str] | None = None) -> None:
+        """One-line ValueError for a setting outside what the circuit can do;
+        ``names`` shows the fields under the caller's names (config keys)."""
+        shown = {f: (names or {}).get(f, f) for f in ("dc_offset_ua", "drift_sd_ua",
+                                                        "drift_tau_s")}
+        for field, name in shown.items():
+            value = getattr(self, field)
             if not math.isfinite(value):
-                raise ValueError(f"ion sense: {name} must be a finite number, got {value}")
+                raise ValueError(f"{name} must be a finite number, got {value}")
         if abs(self.dc_offset_ua) > 10.0:
-            raise ValueError(f"ion sense: dc_offset_ua {self.dc_offset_ua:g} uA is outside "
+            raise ValueError(f"{shown['dc_offset_ua']} {self.dc_offset_ua:g} uA is outside "
                              "+-10 uA (the DAQ's range starts at -5 uA)")
         if not 0.0 <= self.drift_sd_ua <= 5.0:
-            raise ValueError(f"ion sense: drift_sd_ua {self.drift_sd_ua:g} uA is outside 0-5 uA")
+            raise ValueError(f"{shown['drift_sd_ua']} {self.drift_sd_ua:g} uA is outside 0-5 uA")
         if self.drift_tau_s <= 0.0:
-            raise ValueError("ion sense: drift_tau_s must be positive")
+            raise ValueError(f"{shown['drift_tau_s']} must be positive")
 
 
 class IonOffsetDrift:

@@ -133,7 +133,9 @@ class PlantNodeConfig:
         if self.seed < 0:
             raise ValueError("plant: seed must be 0 or more")
         try:
-            self.ion_sense().validate()
+            self.ion_sense().validate({"dc_offset_ua": "ion_offset_ua",
+                                       "drift_sd_ua": "ion_drift_ua",
+                                       "drift_tau_s": "ion_drift_tau_s"})
         except ValueError as exc:
             raise ValueError(f"plant: {exc}") from None
         from plant.params import PRESETS

@@ -69,10 +69,10 @@ def test_offset_drift_is_stationary_with_the_set_spread():
 
 
 @pytest.mark.parametrize("field, value, words", [
-    ("ion_offset_ua", 20.0, "dc_offset_ua 20 uA is outside"),
-    ("ion_drift_ua", -1.0, "drift_sd_ua -1 uA is outside"),
-    ("ion_drift_tau_s", 0.0, "drift_tau_s must be positive"),
-    ("ion_offset_ua", float("nan"), "must be a finite number"),
+    ("ion_offset_ua", 20.0, "ion_offset_ua 20 uA is outside"),
+    ("ion_drift_ua", -1.0, "ion_drift_ua -1 uA is outside"),
+    ("ion_drift_tau_s", 0.0, "ion_drift_tau_s must be positive"),
+    ("ion_offset_ua", float("nan"), "ion_offset_ua must be a finite number"),
 ])
 def test_a_bad_ion_sense_setting_is_refused_in_one_line(field, value, words):
     with pytest.raises(ValueError, match=words) as err:
