@@ -178,10 +178,16 @@ def closed_loop_run(cfg: StudyConfig, engine, ppp_ref: float, row: int,
     grid row ``row``'s."""
     from pc_host.thermal_trim import ThermalWindows
     from plant.engine import run_cycle
+    from plant.ion_sense import IonOffsetDrift, IonSenseParams
     from plant.measurement import DAQ_THETA_DEG, measure_cycle
 
     burn_seed, ion_seed = _seeds(cfg, row) if seeds is None else seeds
     burn_rng, ion_rng = np.random.default_rng(burn_seed), np.random.default_rng(ion_seed)
+    # the ion-sense circuit's offset and drift, as the plant node gives it
+    # (from the ion seed's state, which reading does not advance: a second run
+    # on the same seeds gets the same offsets, as common random numbers need)
+    drift = IonOffsetDrift(IonSenseParams(),
+                           np.random.default_rng([*ion_seed.generate_state(4).tolist(), 1]))
     loop = OfflineLoop(cfg.controller, cfg.gain, ppp_ref)
     env = engine.environment
     map_seen = cfg.map_kpa * (1.0 + env.water_map_rise * env.water)  # as the plant reports
@@ -192,7 +198,7 @@ def closed_loop_run(cfg: StudyConfig, engine, ppp_ref: float, row: int,
         c = run_cycle(engine, sa, burn_rng)
         out["work"].append(c.result.work_j)
         out["ppp"].append(c.result.ppp_deg)
-        m = measure_cycle(c, ion_rng)
+        m = measure_cycle(c, ion_rng, ion_offset_ua=drift.advance(120.0 / cfg.rpm))
         out["features"].append(windows.features(m.ion_adc_ua))
         return m.ion_counts
 

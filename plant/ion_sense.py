@@ -75,3 +75,11 @@ class IonOffsetDrift:
                              + p.drift_sd_ua * math.sqrt(1.0 - a * a)
                              * float(self.rng.standard_normal()))
         return p.dc_offset_ua + self.drift_ua
+
+
+def cylinder_drifts(params: IonSenseParams, seed: int, cylinders: int) -> list[IonOffsetDrift]:
+    """The plant node's circuits, one per cylinder in firing order, each on a
+    generator of its own spawned from ``seed`` (apart from the plant's other
+    draws, which spawn from ``seed`` alone)."""
+    seeds = np.random.SeedSequence([seed, 1]).spawn(cylinders)
+    return [IonOffsetDrift(params, np.random.default_rng(s)) for s in seeds]

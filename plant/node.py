@@ -34,7 +34,7 @@ import numpy as np
 from dbc import extend_next_cycle, segment_buffer
 from dbc.runtime import NodeBase, Timers
 from plant.engine import EngineConfig, check_inputs, run_cycle
-from plant.ion_sense import IonOffsetDrift, IonSenseParams
+from plant.ion_sense import IonSenseParams, cylinder_drifts
 from plant.measurement import measure_cycle
 from plant.params import EngineGeometry, engine_of, parse_firing_order
 
@@ -186,9 +186,8 @@ class PlantNode(NodeBase):
         self.rng = {c: np.random.default_rng(s) for c, s in zip(self.monitored, seeds,
                                                                 strict=True)}
         # each circuit's drift on a generator of its own (every other draw unchanged)
-        drift_seeds = np.random.SeedSequence([config.seed, 1]).spawn(len(self.monitored))
-        self.ion_offset = {c: IonOffsetDrift(config.ion_sense(), np.random.default_rng(s))
-                           for c, s in zip(self.monitored, drift_seeds, strict=True)}
+        self.ion_offset = dict(zip(self.monitored, cylinder_drifts(
+            config.ion_sense(), config.seed, len(self.monitored)), strict=True))
         self.rpm, self.map_kpa, self.water = config.rpm, config.map_kpa, config.water
         self._engines: dict[tuple, EngineConfig] = {}  # see _cylinder_engine
         self.pending: list[tuple[int, dict]] = []  # (from_cycle, changes)

@@ -41,6 +41,7 @@ def test_offline_loop_is_the_live_loop_frame_for_frame(tmp_path, controller):
     chain from one generator): the offline coupling of the ECU and host nodes
     fires exactly the sparks that the live loop over the virtual bus fired."""
     from plant.engine import EngineConfig, run_cycle
+    from plant.ion_sense import IonSenseParams, cylinder_drifts
     from plant.measurement import measure_cycle
 
     cycles, seed = 80, 7
@@ -54,10 +55,12 @@ def test_offline_loop_is_the_live_loop_frame_for_frame(tmp_path, controller):
 
     engine = EngineConfig.from_preset("saab").with_operating_point(1500.0, 55.0)
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+    (drift,) = cylinder_drifts(IonSenseParams(), seed, 1)  # the plant's ion-sense offset
 
     def simulate(sa: float) -> np.ndarray:
         assert rng.random() >= 0.0  # the plant's misfire draw
-        return measure_cycle(run_cycle(engine, sa, rng), rng).ion_counts
+        return measure_cycle(run_cycle(engine, sa, rng), rng,
+                             ion_offset_ua=drift.advance(120.0 / 1500.0)).ion_counts
 
     loop = OfflineLoop(controller, 0.1, 16.0)
     offline = [loop.step(1, k, 1500.0, 55.0, 0.0, simulate) for k in range(cycles)]
