@@ -320,7 +320,9 @@ class HostNode(NodeBase):
             self.applied_ok += ok
         thermal = None
         if ok and cyc.ion is not None and self._thermal is not None:
-            thermal = self._thermal.features(cyc.ion)
+            estimator = self.estimators.get(cyc.cylinder)
+            thermal = self._thermal.features(
+                cyc.ion, estimator.baseline_ua if estimator is not None else 0.0)
         correction = self.controller.update(ControlInput(
             cyc.cylinder, cyc.cycle, ppp, ok, self.ppp_ref, applied,
             rpm=cyc.rpm if cyc.rpm is not None else math.nan,

@@ -2,10 +2,13 @@
 
 "The reference value for the PPP gives a possibility to have different spark
 schedules for different operating points": here the PPP at MBT of the nominal
-engine, which moves from 18 deg ATDC at 1000 rpm to 11.5 deg at 6000 rpm
-(heat transfer per degree of crank falls with speed, Publ. 7 Sec. 7) and by
-about 1 deg over the load range. A constant 16 deg costs 0.2 % of work at
-3000 rpm and 0.45 % at 4500 rpm (``ionspark study efficiency --rpm ...``).
+engine. At 55 kPa it moves from 18 deg ATDC at 1000 rpm to 13 deg at
+4000-5000 rpm (heat transfer per degree of crank falls with speed, Publ. 7
+Sec. 7), and back to 13.5 deg at 6000 rpm, where the burn is longer (a
+longer burn puts the optimum later, Publ. 7 Fig. 21); it moves by 1-2 deg
+over the load range at low speed, more at high speed and light load. A
+constant 16 deg costs work away from the anchor (``ionspark study efficiency
+--rpm ...``).
 
 The table is calibrated offline from the plant's MBT search
 (:func:`calibrate`, ``python -m pc_host.reference_map`` prints it) and kept
@@ -26,18 +29,18 @@ import numpy as np
 ANCHOR_RPM = 1500.0
 ANCHOR_MAP_KPA = 55.0
 
-RPM = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0, 5000.0, 6000.0)
+RPM = (1000.0, 1500.0, 2000.0, 2500.0, 3000.0, 3500.0, 4000.0, 5000.0, 6000.0, 7000.0)
 MAP_KPA = (30.0, 40.0, 50.0, 55.0, 60.0, 70.0, 80.0, 100.0)
 #: PPP at MBT, deg ATDC, saab preset without cycle-to-cycle variation (rows: MAP_KPA).
 MBT_PPP_DEG = (
-    (18.79, 16.96, 16.04, 15.42, 14.79, 14.17, 13.63, 12.78, 12.14),
-    (18.39, 16.55, 15.52, 14.80, 14.19, 13.65, 13.19, 12.43, 11.85),
-    (18.09, 16.25, 15.19, 14.45, 13.86, 13.35, 12.90, 12.18, 11.62),
-    (17.95, 16.13, 15.06, 14.32, 13.73, 13.22, 12.79, 12.09, 11.50),
-    (17.83, 16.00, 14.94, 14.20, 13.62, 13.12, 12.68, 11.99, 11.41),
-    (17.62, 15.81, 14.75, 14.00, 13.41, 12.92, 12.51, 11.83, 11.25),
-    (17.42, 15.63, 14.58, 13.84, 13.25, 12.77, 12.37, 11.67, 11.13),
-    (17.12, 15.35, 14.30, 13.56, 13.00, 12.51, 12.12, 11.45, 10.88),
+    (18.79, 16.96, 16.04, 15.42, 14.79, 14.17, 14.35, 16.20, 18.58, 20.77),
+    (18.39, 16.55, 15.52, 14.80, 14.19, 13.65, 13.55, 14.06, 15.79, 17.76),
+    (18.09, 16.25, 15.19, 14.45, 13.86, 13.35, 13.17, 13.19, 14.01, 15.62),
+    (17.95, 16.13, 15.06, 14.32, 13.73, 13.22, 13.03, 12.96, 13.47, 14.79),
+    (17.83, 16.00, 14.94, 14.20, 13.62, 13.12, 12.91, 12.78, 13.09, 14.10),
+    (17.62, 15.81, 14.75, 14.00, 13.41, 12.92, 12.72, 12.52, 12.62, 13.14),
+    (17.42, 15.63, 14.58, 13.84, 13.25, 12.77, 12.56, 12.33, 12.32, 12.60),
+    (17.12, 15.35, 14.30, 13.56, 13.00, 12.51, 12.30, 12.04, 11.95, 12.01),
 )
 
 

@@ -122,6 +122,11 @@ class OfflineLoop:
                 if node is not src:
                     queue += [(m, node) for m in node.on_frame(msg, self.now)]
 
+    def baseline_ua(self, cylinder: int) -> float:
+        """The ion-sense offset the host's estimator of ``cylinder`` takes off."""
+        estimator = self.host.estimators.get(cylinder)
+        return estimator.baseline_ua if estimator is not None else 0.0
+
     def step(self, cylinder: int, cycle: int, rpm: float, map_kpa: float, water: float,
              simulate: Callable[[float], np.ndarray]) -> tuple[float, float, str]:
         """One combustion; returns (spark applied, host's PPP estimate, status)."""
@@ -199,11 +204,12 @@ def closed_loop_run(cfg: StudyConfig, engine, ppp_ref: float, row: int,
         out["work"].append(c.result.work_j)
         out["ppp"].append(c.result.ppp_deg)
         m = measure_cycle(c, ion_rng, ion_offset_ua=drift.advance(120.0 / cfg.rpm))
-        out["features"].append(windows.features(m.ion_adc_ua))
+        out["features"].append(m.ion_adc_ua)  # read after the host saw it (its baseline)
         return m.ion_counts
 
     for k in range(cfg.warmup + cfg.cycles):
         sa, est, status = loop.step(1, k, cfg.rpm, map_seen, env.water, simulate)
+        out["features"][-1] = windows.features(out["features"][-1], loop.baseline_ua(1))
         out["sa"].append(sa)
         out["est"].append(est)
         out["ok"].append(status == "ok")

@@ -79,15 +79,21 @@ class ThermalWindows:
         return cls(slice(lo, hi), int(np.searchsorted(theta, LATE_FROM_DEG, side="right")),
                    float((theta[-1] - theta[0]) / (theta.size - 1)), int(theta.size))
 
-    def features(self, ion_ua: np.ndarray) -> tuple[float, float]:
+    def features(self, ion_ua: np.ndarray, baseline_ua: float = 0.0) -> tuple[float, float]:
         """(ln peak uA, ln late charge uA*deg) of one cycle's post-flame current.
 
         Peak: the largest sample in :data:`PEAK_WINDOW_DEG`; late charge: the
         sum of the positive current after :data:`LATE_FROM_DEG` times the
-        sample spacing. Both floored at :data:`FLOOR_UA` before the log."""
+        sample spacing. Both floored at :data:`FLOOR_UA` before the log.
+        ``baseline_ua``: the ion-sense circuit's offset, taken off first (the
+        estimator's :attr:`~pc_host.estimators.Estimator.baseline_ua`): over
+        the ~70 samples of the late charge an offset of 3 % of the peak would
+        read as a third more heat in the gas."""
         ion = np.asarray(ion_ua, dtype=float)
         if ion.shape != (self.size,):
             raise ValueError(f"ion buffer: {ion.size} samples on {self.size} angles")
+        if baseline_ua:
+            ion = ion - baseline_ua
         peak = float(np.max(ion[self.peak]))
         charge = float(np.sum(np.maximum(ion[self.late:], 0.0))) * self.step_deg
         return math.log(max(peak, FLOOR_UA)), math.log(max(charge, FLOOR_UA))

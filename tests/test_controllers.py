@@ -225,10 +225,14 @@ def test_mapped_is_scheduled_at_the_anchor_and_follows_the_map_elsewhere():
     for n in range(30):
         u = ControlInput(1, n, 16.0 + rng.normal(0, 2), True, 16.0, 0.0, 1500.0, 55.0)
         assert m.update(u) == s.update(u)
-    # speed 4500 rpm: the reference moves ~3.7 deg earlier, fed forward as more advance
+    # speed 4500 rpm: the reference moves ~3.1 deg earlier, fed forward as more advance
+    from pc_host.reference_map import DEFAULT
+
+    shift = DEFAULT.shift(4500.0, 55.0)
+    assert -3.5 < shift < -2.5
     before = m.state(1).ref
     cmd = m.update(ControlInput(1, 30, 16.0, True, 16.0, 0.0, 4500.0, 55.0))
-    assert m.state(1).ref == pytest.approx(before - 3.7, abs=0.2)
-    assert cmd > 3.7 / 0.8 - 0.5
+    assert m.state(1).ref == pytest.approx(before + shift, abs=0.2)
+    assert cmd > -shift / 0.8 - 0.5
     # no operating point given: the commanded reference as is
     assert get_controller("mapped").update(ci(16.0, 0.0)) == pytest.approx(0.0)

@@ -289,7 +289,15 @@ def test_on_the_plant_the_trim_follows_heat_transfer_and_wins_work(heat_transfer
     assert mean(trimmed, ppp, 2.0) > mean(fixed, ppp, 2.0) + 1.0
     loss = "closed_loop_loss_pct"
     assert np.mean([r[loss] for r in trimmed]) < 0.6 * np.mean([r[loss] for r in fixed])
-    assert max(r["closed_loop_sa_std_deg"] for r in trimmed) < 1.0
+    # the trim adds little spark scatter of its own (its learning moves it over
+    # the run): each trimmed run's spark SD is within 0.3 deg of the fixed
+    # reference's on the same seed and disturbance (at 1000 rpm both reach
+    # ~1.1 deg: the PPP scatters ~3 deg there)
+    sd = "closed_loop_sa_std_deg"
+    for t, f in zip(trimmed, fixed, strict=True):
+        assert t["c1_scale"] == f["c1_scale"]
+        assert t[sd] < f[sd] + 0.3
+    assert max(r[sd] for r in trimmed) < 1.2
 
 
 def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_path, capsys):
