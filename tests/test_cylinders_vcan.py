@@ -9,6 +9,7 @@ import json
 
 import can
 import pytest
+from guest_scenario import guest_scenario
 
 import ionspark_launch  # noqa: F401 - first: it imports python-can (see test_loop_vcan)
 from dbc import load_database
@@ -17,37 +18,10 @@ from plant.params import FIRING_ORDERS
 pytestmark = pytest.mark.vcan
 
 CYCLES = 8
-# a late map (PPP near 30 deg), the loop on from cycle 1; lockstep's dead-peer delays
-# long, as in test_loop_vcan: the emulated guest can stall a healthy node for seconds
-SCENARIO = f"""\
-cycles = {CYCLES}
-pace = "lockstep"
-seed = 2
-[testcell]
-rpm = 1500.0
-map_kpa = 55.0
-ppp_ref_deg = 16.0
-controller = false
-[plant]
-peer_timeout_s = 60.0
-spark_timeout_s = 30.0
-answer_timeout_s = 30.0
-[ecu]
-base_offset_deg = -12.0
-lockstep_timeout_s = 30.0
-[host]
-buffer_timeout_s = 30.0
-[[timeline]]
-cycle = 1
-controller = true
-"""
-
-
 def test_eight_cylinders_on_vcan_close_the_loop_on_every_cylinder(vcan_channel, tmp_path):
     import ionspark
 
-    path = tmp_path / "eight.toml"
-    path.write_text(SCENARIO)
+    path = guest_scenario(tmp_path / "eight.toml", CYCLES, 1)
     out = tmp_path / "out"
     rc = ionspark.main(["run", "--scenario", str(path), "--cylinders", "8", "--interface",
                         "socketcan", "--channel", vcan_channel, "--out", str(out), "--quiet",

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from guest_scenario import guest_scenario
 
 import ionspark_launch  # noqa: F401 - first: python-can without asammdf (see _import_can)
 from dbc import load_contract
@@ -33,46 +34,11 @@ pytestmark = pytest.mark.vcan
 RATE = 250.0  # frames/s of random traffic
 RUN_TIMEOUT_S = 300.0
 
-SCENARIO = """\
-description = "fuzz campaign: controller-on, switched on at cycle 20"
-cycles = {cycles}
-pace = "{pace}"
-seed = 5
-
-[testcell]
-rpm = {rpm}
-map_kpa = 55.0
-ppp_ref_deg = 16.0
-controller = false
-
-[plant]
-peer_timeout_s = 60.0
-spark_timeout_s = 30.0
-answer_timeout_s = 30.0
-
-[ecu]
-base_offset_deg = -12.0
-lockstep_timeout_s = 30.0
-
-[host]
-buffer_timeout_s = {buffer_timeout}
-
-[[timeline]]
-cycle = 20
-controller = true
-
-[[timeline]]
-cycle = {ref_step}
-ppp_ref_deg = 18.0
-"""
-
-
 def scenario(tmp_path: Path, pace: str, cycles: int, rpm: float = 1500.0) -> str:
-    path = tmp_path / f"fuzz-{pace}.toml"
-    path.write_text(SCENARIO.format(
-        cycles=cycles, pace=pace, rpm=rpm, ref_step=cycles // 2,
-        buffer_timeout=30.0 if pace == "lockstep" else 0.05))
-    return str(path)
+    return guest_scenario(tmp_path / f"fuzz-{pace}.toml", cycles, 20, pace=pace, rpm=rpm,
+                          seed=5, buffer_timeout_s=30.0 if pace == "lockstep" else 0.05,
+                          ref_step_cycle=cycles // 2,
+                          description="fuzz campaign: controller-on, switched on at cycle 20")
 
 
 def progress(out: Path) -> int:

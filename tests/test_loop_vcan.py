@@ -27,6 +27,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from guest_scenario import guest_scenario
 
 import ionspark_launch  # first: it imports python-can without asammdf (see _import_can)
 
@@ -38,45 +39,8 @@ RUN_TIMEOUT_S = 300.0  # per run, passed to `ionspark run --timeout`
 TOOL_TIMEOUT_S = 120.0  # a cantools start-up in the guest takes ~30 s
 MARKER_ID = 0x5A5  # no message of the DBC: traffic of a test, not of the loop
 
-# The thesis experiment of Publ. 2 Fig. 4 (shipped as controller-on: a late spark map, PPP
-# near 30 deg, the loop switched on with the reference at 16 deg), shortened for the guest.
-SCENARIO = """\
-description = "vcan test: controller-on, switched on at cycle {switch}"
-cycles = {cycles}
-pace = "lockstep"
-seed = 2
-
-[testcell]
-rpm = 1500.0
-map_kpa = 55.0
-ppp_ref_deg = 16.0
-controller = false
-
-[plant]
-# Lockstep's dead-peer delays, longer than the 5 s defaults: on a loaded machine the
-# emulated guest can stall a healthy node for seconds. A lost frame still shows, as a
-# counted timeout after the delay.
-peer_timeout_s = 60.0
-spark_timeout_s = 30.0
-answer_timeout_s = 30.0
-
-[ecu]
-base_offset_deg = -12.0
-lockstep_timeout_s = 30.0
-
-[host]
-buffer_timeout_s = 30.0
-
-[[timeline]]
-cycle = {switch}
-controller = true
-"""
-
-
 def scenario(tmp_path: Path, cycles: int, switch: int = 4) -> str:
-    path = tmp_path / f"vcan-{cycles}.toml"
-    path.write_text(SCENARIO.format(cycles=cycles, switch=min(switch, cycles - 1)))
-    return str(path)
+    return guest_scenario(tmp_path / f"vcan-{cycles}.toml", cycles, min(switch, cycles - 1))
 
 
 def run_loop(out: Path, *argv: str) -> tuple[int, dict | None]:
@@ -655,9 +619,7 @@ def test_the_recorder_keeps_every_frame_at_four_cylinders_and_6000_rpm(vcan_chan
     the nodes cannot keep up with the crank (misses and overruns, counted), but no frame is
     lost below them: the recorder logs every frame every other node sent, the kernel
     drops nothing, and every cylinder-cycle the plant ran has its row."""
-    path = tmp_path / "busy.toml"
-    path.write_text(SCENARIO.format(cycles=40, switch=4).replace(
-        'pace = "lockstep"', 'pace = "realtime"').replace("rpm = 1500.0", "rpm = 6000.0"))
+    path = guest_scenario(tmp_path / "busy.toml", 40, 4, pace="realtime", rpm=6000.0)
     out = tmp_path / "out"
     argv = ["--scenario", str(path), "--cylinders", "4", "--interface", "socketcan",
             "--channel", vcan_channel, "--quiet", "--no-plots"]
