@@ -43,6 +43,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from pc_host.parabola import least_squares_parabola
+
 Q_MIN = 1e-3  # a class must hold at least this fraction of the charge
 VAR_MIN_DEG2 = 0.25  # ... and be wider than sigma = 0.5 deg (half a sample)
 
@@ -679,25 +681,8 @@ def _log_parabola_vertex(theta, w, first, n, cut):
     for i in range(lo, hi + 1):
         xm += theta[i]
     xm /= m
-    # Normal equations of y = c0 + c1 x + c2 x^2 on x = theta - mean (well conditioned).
-    s1 = s2 = s3 = s4 = 0.0
-    t0 = t1 = t2 = 0.0
-    for i in range(lo, hi + 1):
-        x = theta[i] - xm
-        y = math.log(w[i])
-        x2 = x * x
-        s1 += x
-        s2 += x2
-        s3 += x2 * x
-        s4 += x2 * x2
-        t0 += y
-        t1 += x * y
-        t2 += x2 * y
-    det = m * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
-    if det == 0.0:
-        return np.nan
-    c1 = (m * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s3 * s2) + s2 * (s1 * t2 - t1 * s2)) / det
-    c2 = (m * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)) / det
+    # centred on the run's mean angle: well-conditioned normal equations
+    c2, c1 = least_squares_parabola(theta[lo:hi + 1] - xm, np.log(w[lo:hi + 1]))
     if not c2 < 0.0:
         return np.nan
     v = xm - c1 / (2.0 * c2)

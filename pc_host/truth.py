@@ -35,6 +35,8 @@ import math
 
 import numpy as np
 
+from pc_host.parabola import least_squares_parabola
+
 
 def ppp_from_pressure(theta_deg: np.ndarray, pressure_pa: np.ndarray,
                       half_width: int = 2) -> float:
@@ -54,41 +56,13 @@ def ppp_from_pressure(theta_deg: np.ndarray, pressure_pa: np.ndarray,
     lo, hi = max(k - half_width, 0), min(k + half_width + 1, th.size)
     if hi - lo < 3 or k in (0, th.size - 1):
         return float(th[k])
-    x = (th[lo:hi] - th[k]).tolist()
-    y = (p[lo:hi] - p[k]).tolist()
-    a, b = _parabola(x, y)
+    x = th[lo:hi] - th[k]
+    a, b = least_squares_parabola(x, p[lo:hi] - p[k])
     if not a < 0.0:
         return float(th[k])
     vertex = -b / (2.0 * a)
     # The vertex of a concave fit around the largest sample lies within the fit.
     return float(th[k] + min(max(vertex, x[0]), x[-1]))
-
-
-def _parabola(x: list[float], y: list[float]) -> tuple[float, float]:
-    """``(a, b)`` of the least-squares ``a x^2 + b x + c`` through 3-5 points, from
-    the normal equations by Cramer's rule: the same fit as ``np.polyfit(x, y, 2)``
-    at a tenth of its cost (it runs on every cycle the host validates)."""
-    s0 = float(len(x))
-    s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
-    for xi, yi in zip(x, y, strict=True):
-        x2 = xi * xi
-        s1 += xi
-        s2 += x2
-        s3 += x2 * xi
-        s4 += x2 * x2
-        t0 += yi
-        t1 += xi * yi
-        t2 += x2 * yi
-    # | s4 s3 s2 | |a|   |t2|
-    # | s3 s2 s1 | |b| = |t1|
-    # | s2 s1 s0 | |c|   |t0|
-    m00, m01, m02 = s2 * s0 - s1 * s1, s3 * s0 - s1 * s2, s3 * s1 - s2 * s2
-    det = s4 * m00 - s3 * m01 + s2 * m02
-    if det == 0.0:
-        return math.nan, math.nan
-    a = (t2 * m00 - s3 * (t1 * s0 - s1 * t0) + s2 * (t1 * s1 - s2 * t0)) / det
-    b = (s4 * (t1 * s0 - s1 * t0) - t2 * m01 + s2 * (s3 * t0 - t1 * s2)) / det
-    return a, b
 
 
 #: Mean pressure over ``BURN_TEST_DEG`` after TDC over that at the same angles

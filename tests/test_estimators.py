@@ -523,17 +523,18 @@ def test_least_squares_accuracy_on_plant_cycles(sweep, name):
     assert abs(t["bias"]) <= 1.0 and t["rms"] <= 3.0 and t["ok"] >= 0.5 * t["n"]
 
 
-def test_pressure_ppp_parabola_is_numpys_least_squares_fit():
-    """truth._parabola (closed form, on the host's hot path) against np.polyfit."""
-    from pc_host.truth import _parabola
+def test_the_parabola_fit_is_numpys_least_squares_fit():
+    """pc_host.parabola (closed form, for the pressure PPP and the post-flame
+    vertex, on the host's hot path) against np.polyfit."""
+    from pc_host.parabola import least_squares_parabola
 
     rng = np.random.default_rng(3)
-    for n in (3, 4, 5):
+    for n in (3, 4, 5, 9):
         for _ in range(500):
             x = np.sort(rng.choice(np.arange(-4.0, 5.0), n, replace=False))
             y = rng.normal(size=n) * 1e5
             want = np.polyfit(x, y, 2)[:2]
-            assert np.allclose(_parabola(x.tolist(), y.tolist()), want, rtol=1e-8, atol=1e-6)
+            assert np.allclose(least_squares_parabola(x, y), want, rtol=1e-8, atol=1e-6)
 
 
 def test_a_row_whose_sums_overflow_fails_and_leaves_the_history_alone():
