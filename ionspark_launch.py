@@ -695,8 +695,8 @@ def node_argv(role: str, args: argparse.Namespace, out_dir: Path) -> list[str]:
     """The command line that runs ``role`` alone with the run's settings."""
     argv = [sys.executable, "-m", "ionspark", COMMANDS[role], "--out", str(out_dir)]
     for flag in ("scenario", "interface", "channel", "pace", "cycles", "rpm", "seed",
-                 "controller", "gain", "cylinders", "firing_order", "pressure_cylinders",
-                 "bitrate", "data_bitrate"):
+                 "controller", "gain", "trim_calibration", "cylinders", "firing_order",
+                 "pressure_cylinders", "bitrate", "data_bitrate"):
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag.replace('_', '-')}", str(value)]

@@ -1,0 +1,33 @@
+"""Nodes run as processes get every setting of the run (ionspark_launch.node_argv).
+
+A run option that node_argv does not pass on is silently replaced by its
+default in the node processes (socketcan, udp_multicast, ...): the adaptive
+host used the package's thermal-trim calibration whatever --trim-calibration
+said. Every experiment option of `ionspark run` must reach each node command
+and parse back to the same value there.
+"""
+
+from __future__ import annotations
+
+import ionspark
+import ionspark_launch as launch
+
+RUN = ["run", "--scenario", "controller-on", "--pace", "lockstep", "--cylinders", "6",
+       "--firing-order", "1-5-3-6-2-4", "--pressure-cylinders", "1", "--cycles", "12",
+       "--rpm", "3000", "--controller", "adaptive", "--gain", "0.2",
+       "--trim-calibration", "/tmp/my-trim.json", "--seed", "9", "--interface", "socketcan",
+       "--channel", "vcan0", "--bitrate", "500000", "--data-bitrate", "2000000", "--classic"]
+SETTINGS = ("scenario", "pace", "cylinders", "firing_order", "pressure_cylinders", "cycles",
+            "rpm", "controller", "gain", "trim_calibration", "seed", "interface", "channel",
+            "bitrate", "data_bitrate", "classic")
+
+
+def test_every_run_setting_reaches_every_node_command(tmp_path):
+    parser = ionspark.build_parser()
+    run_args = parser.parse_args(RUN)
+    for role in launch.COMMANDS:
+        argv = launch.node_argv(role, run_args, tmp_path / role)
+        assert argv[1:3] == ["-m", "ionspark"]
+        node_args = parser.parse_args(argv[3:])
+        for name in SETTINGS:
+            assert getattr(node_args, name) == getattr(run_args, name), (role, name)
