@@ -1,4 +1,6 @@
-"""Nodes run as processes get every setting of the run (ionspark_launch.node_argv).
+"""The command line's plumbing: node commands and JSON output.
+
+Nodes run as processes get every setting of the run (ionspark_launch.node_argv).
 
 A run option that node_argv does not pass on is silently replaced by its
 default in the node processes (socketcan, udp_multicast, ...): the adaptive
@@ -31,3 +33,16 @@ def test_every_run_setting_reaches_every_node_command(tmp_path):
         node_args = parser.parse_args(argv[3:])
         for name in SETTINGS:
             assert getattr(node_args, name) == getattr(run_args, name), (role, name)
+
+
+def test_json_output_takes_numpy_arrays_and_scalars():
+    """ionspark.jsonable: what --json prints (arrays raised on .item())."""
+    import json
+
+    import numpy as np
+
+    obj = {"a": np.array([1.0, np.nan, 3.0]), "b": np.float32(2.5), "c": (np.int64(4),),
+           "d": np.array([[1, 2], [3, 4]]), "e": float("inf"), "f": "text"}
+    assert json.loads(json.dumps(ionspark.jsonable(obj), allow_nan=False)) == {
+        "a": [1.0, None, 3.0], "b": 2.5, "c": [4], "d": [[1, 2], [3, 4]], "e": None,
+        "f": "text"}
