@@ -222,7 +222,7 @@ def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pc_host.plots import zero_phase_lp
+    from pc_host.plots import smooth_for_display
     from plant.figure_io import save_figure
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 6.4), sharex=True)
@@ -233,9 +233,9 @@ def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
         cyc = c["cycle"][sel]
         true = np.where(c["misfire"][sel] == 1, np.nan, c["ppp_true_deg"][sel])
         torque = c["torque_nm"][sel]
-        axes[0].plot(cyc, zero_phase_lp(true), color=color, lw=1.3, label=name)
+        axes[0].plot(cyc, smooth_for_display(true), color=color, lw=1.3, label=name)
         axes[1].plot(cyc, c["spark_advance_deg"][sel], color=color, lw=1.0, label=name)
-        axes[2].plot(cyc, zero_phase_lp(torque), color=color, lw=1.3, label=name)
+        axes[2].plot(cyc, smooth_for_display(torque), color=color, lw=1.3, label=name)
         gains[name] = float(np.mean(torque[(cyc >= 600)]) - np.mean(torque[(cyc >= 350)
                                                                           & (cyc < 500)]))
     axes[0].plot(cyc, c["ppp_ref_deg"][sel], "-.", color="k", lw=1.0, label="reference")

@@ -2,8 +2,8 @@
 
 A node is a small state machine (see :class:`Node`): it is told about each
 received frame and each expired timer and answers with the frames to send.
-It never touches the bus or the clock itself; :func:`run_node` does, with the
-bus and the clock it is given. That is what lets one node run on python-can's
+It never touches the bus or the clock itself; :class:`NodeRunner` does, with
+the bus and the clock it is given. That is what lets one node run on python-can's
 ``virtual`` bus in a thread, on SocketCAN ``vcan0`` in its own process, or on a
 real adapter, paced by the wall clock or in lockstep.
 """

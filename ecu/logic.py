@@ -83,9 +83,6 @@ class SparkLogic:
         if cycle == st.last_cycle:
             st.fresh = True
 
-    def has_fresh_correction(self, cylinder: int) -> bool:
-        return self.state(cylinder).fresh
-
     def decide(self, cylinder: int, cycle: int, rpm: float, map_kpa: float) -> SparkDecision:
         cfg = self.config
         st = self.state(cylinder)

@@ -56,7 +56,11 @@ def _spans(ax, x, mask, color, label, alpha=0.12):
                    label=label if i == 0 else None)
 
 
-def zero_phase_lp(y: np.ndarray) -> np.ndarray:
+def smooth_for_display(y: np.ndarray) -> np.ndarray:
+    """A display smoother for the figures' torque lines: 3rd-order Butterworth
+    at 0.3 of Nyquist, forward and backward over the finite samples (NaN where
+    y is NaN). Not the thesis's LP filter of the analysis
+    (:func:`pc_host.analysis.zero_phase_lp`), whose figures it must not feed."""
     good = np.isfinite(y)
     out = np.full_like(y, np.nan)
     if good.sum() > 12:
@@ -105,7 +109,7 @@ def _draw(axes, c: dict[str, np.ndarray]) -> None:
     sa.plot(cyc, c["spark_advance_deg"], color="k", lw=1)
     torque = np.where(misfire, np.nan, c["torque_nm"])
     tq.plot(cyc, torque, ".", ms=2, color="0.75", label="torque, each cycle")
-    tq.plot(cyc, zero_phase_lp(torque), color="k", lw=1.4, label="torque, zero-phase LP")
+    tq.plot(cyc, smooth_for_display(torque), color="k", lw=1.4, label="torque, zero-phase LP")
     if misfire.any():  # at the foot of the panel, in axes coordinates
         tq.plot(cyc[misfire], np.full(misfire.sum(), 0.04), "|", color="tab:red", ms=8,
                 transform=tq.get_xaxis_transform(), label="misfire (no torque drawn)")

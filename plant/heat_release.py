@@ -149,13 +149,6 @@ def cumulative(theta_deg: np.ndarray, rate: np.ndarray,
     return q - float(np.mean(q[window]))
 
 
-def corrected_pressure(theta_rec: np.ndarray, p_meas: np.ndarray, gain: float,
-                       offset_pa: float) -> tuple[np.ndarray, np.ndarray]:
-    """(p, dp/dθ) from the measured trace, Publ. 6 eq. 10; dp_m/dθ is the central
-    difference of Publ. 6 Sec. 3.3 (one-sided at the two ends)."""
-    return (p_meas - offset_pa) / gain, np.gradient(p_meas, theta_rec) / gain
-
-
 def undo_leakage(theta_deg: np.ndarray, u: np.ndarray, rpm: float, tau_c_s: float
                  ) -> np.ndarray:
     """Invert the leaking charge amplifier of Publ. 6 eq. 9 (as :mod:`plant.sensors`

@@ -39,7 +39,6 @@ the eigenvector of λ_min is the direction in which V_N changes least.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -484,13 +483,6 @@ def systematic(model: MotoredModel, traces: Sequence[PressureTrace],
             break
         current.remove(removed)
     return steps
-
-
-def model_from(geometry: EngineGeometry, heat_release: HeatReleaseParams, rpm: float,
-               step_deg: float = 1.0) -> MotoredModel:
-    if not (math.isfinite(rpm) and rpm > 0.0):
-        raise ValueError(f"engine speed must be positive, got {rpm:g}")
-    return MotoredModel(geometry, heat_release, rpm, step_deg)
 
 
 def identification_figure(path: str, seed: int = 0) -> list[dict]:
