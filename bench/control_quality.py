@@ -153,7 +153,8 @@ def floor_settle(scenario: str) -> dict:
     from pc_host.analysis import step_metrics
 
     ns = argparse.Namespace(scenario=scenario, cycles=None, seed=None, pace=None, rpm=None,
-                            controller=None, gain=None, cylinders=None)
+                            controller=None, gain=None, cylinders=None,
+                            firing_order=None, pressure_cylinders=None)
     sc, _ = launch.load(ns)
     ref = np.full(sc.cycles, sc.testcell.ppp_ref_deg)
     for ev in sc.timeline:
