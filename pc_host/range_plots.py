@@ -17,6 +17,7 @@ from pc_host.range_feasibility import RULE_LETTER, ruled_out
 from pc_host.range_goals import GOAL_TEXT
 
 ERROR_SPAN_DEG = 3.0  # colour range of the PPP error panel, +- deg (six goal widths)
+COLOUR_SPAN_MIN = {"false_misfire_share": 2.0, "sa_sd_deg": 2.0}  # twice the goals
 #: per panel: row key, title, unit scale, text format, colour map, goal key (None: no goal)
 PANELS = (
     ("ok_share", "usable (ok) estimates [%]", 100.0, "{:.0f}", "viridis", "ok_share"),
@@ -77,8 +78,11 @@ def _panel(fig, ax, res: dict, key: str, title: str, scale: float, fmt: str, cma
         vmin, vmax = -lim, lim
         extend = "both" if big > lim else "neither"
     else:
+        # at least twice the goal's bound: an all-zero panel (no false
+        # misfire anywhere) reads as zero against the 1 % goal, not as a
+        # colour scale of 1e-9
         vmin = 0.0
-        vmax = max(float(finite.max()) if finite.size else 1.0, 1e-9)
+        vmax = max(float(finite.max()) if finite.size else 1.0, COLOUR_SPAN_MIN.get(key, 1.0))
         if key == "ok_share":
             vmax = 100.0
     cm = matplotlib.colormaps[cmap].with_extremes(bad="0.85")
@@ -145,7 +149,8 @@ def plot_range(res: dict, out_dir) -> Path:
     p, c = res["protocol"], res["counts"]
     fig.suptitle(f"study range: closed loop at the MBT PPP, {p['cycles']} cycles per point, "
                  f"metrics over the last {p['window_cycles']}: {c['meets']} points meet every "
-                 f"goal, {c['infeasible']} infeasible, {c['defect']} defects\nhatched: goal "
+                 f"goal, {c['infeasible']} infeasible, {c['defect']} "
+                 f"{'defect' if c['defect'] == 1 else 'defects'}\nhatched: goal "
                  f"missed (red outline: a defect, no physical reason; grey: ruled out by the "
                  f"physics, letters)", fontsize=10)
     out = Path(out_dir)
