@@ -15,7 +15,8 @@ import sys
 # imports no numerics (tests/test_range_study.py keeps them equal)
 RPM_GRID = (1000.0, 1500.0, 2500.0, 3500.0, 4500.0, 5500.0, 6500.0)
 MAP_GRID_KPA = (35.0, 55.0, 80.0, 100.0)
-DEFAULT_CYCLES = 300
+DEFAULT_CYCLES = 600
+DEFAULT_WINDOW = 400
 DEFAULT_LOOP_ON_CYCLE = 50
 DEFAULT_BASE_OFFSET_DEG = -6.0
 
@@ -126,6 +127,7 @@ def cmd_range(args: argparse.Namespace):
     cfg = RangeConfig(
         rpm=args.rpm or RPM_GRID, map_kpa=args.map or MAP_GRID_KPA,
         cycles=args.cycles, loop_on_cycle=args.loop_on, base_offset_deg=args.base_offset,
+        window_cycles=args.window,
         seed=args.seed, cylinders=args.cylinders)
     jobs = default_jobs() if args.jobs is None else args.jobs
     try:
@@ -188,6 +190,9 @@ def register(kinds) -> None:
                    help="manifold pressures, kPa (default 35,55,80,100)")
     p.add_argument("--cycles", type=_positive_int, default=DEFAULT_CYCLES,
                    help=f"engine cycles per point (default {DEFAULT_CYCLES})")
+    p.add_argument("--window", type=_positive_int, default=DEFAULT_WINDOW, metavar="CYCLES",
+                   help="metrics over the last CYCLES controller-on cycles (default "
+                        f"{DEFAULT_WINDOW}; the shorter of it and the closed-loop run)")
     p.add_argument("--loop-on", type=_positive_int, default=DEFAULT_LOOP_ON_CYCLE, metavar="CYCLE",
                    help=f"cycle the loop switches on (default {DEFAULT_LOOP_ON_CYCLE})")
     p.add_argument("--base-offset", type=finite_float, default=DEFAULT_BASE_OFFSET_DEG,

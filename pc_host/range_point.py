@@ -29,7 +29,10 @@ from pc_host.range_feasibility import feasibility, point_physics, ruled_out
 from pc_host.range_goals import GOAL_NAMES, meets_goals
 
 BASE_SCENARIO = "controller-on"  # the protocol this study repeats at every point
-WINDOW = 100  # the last controller-on cycles the metrics are taken over
+# the last controller-on cycles the metrics are taken over: 400, because the
+# PPP scatters ~3 deg from cycle to cycle at light load, so the mean error of
+# 100 cycles has a standard error of ~0.3 deg, too coarse for a +-0.5 deg goal
+WINDOW = 400
 #: the metric of each goal, and which way is worse across cylinders
 WORST = {"ok_share": min, "false_misfire_share": max, "sa_sd_deg": max}
 
@@ -46,6 +49,7 @@ class PointTask:
     seed: int
     cylinders: int
     out_dir: str
+    window_cycles: int = WINDOW
 
     def label(self) -> str:
         return f"{self.rpm:g} rpm, {self.map_kpa:g} kPa"
@@ -132,14 +136,14 @@ def settle_cycles(control: dict, cylinder: int, loop_on_cycle: int) -> int | Non
 
 
 def cylinder_metrics(health: dict, control: dict, c: dict, cylinder: int,
-                     loop_on_cycle: int) -> dict:
+                     loop_on_cycle: int, window: int) -> dict:
     """One cylinder's figures: ``loop_health``'s goal metrics and verdict on the
     loop, the settle of the switch-on step, the error's standard error, the
     goals met and the loop's state over the window."""
     h = health[f"cylinder_{cylinder}"]
     metrics = {k: h.get(k) for k in GOAL_NAMES}
     return {**metrics,
-            "ppp_error_se_deg": ppp_error_se(c, cylinder, WINDOW),
+            "ppp_error_se_deg": ppp_error_se(c, cylinder, window),
             "settle_cycles": settle_cycles(control, cylinder, loop_on_cycle),
             "closed_loop_effective": h.get("closed_loop_effective"),
             "reason": h.get("reason"),
@@ -148,7 +152,7 @@ def cylinder_metrics(health: dict, control: dict, c: dict, cylinder: int,
             "meets_goals": meets_goals(metrics),
             # the ECU's status and the host's loop state (closed, holding, pressure
             # fallback...) over the window, as the run recorded them
-            "loop_state": {**loop_state(c, cylinder, WINDOW),
+            "loop_state": {**loop_state(c, cylinder, window),
                            "host_loop_state": h.get("loop_state_counts")}}
 
 
@@ -198,9 +202,10 @@ def run_point(task: PointTask) -> dict:
     cylinders = configs["plant"].monitored_cylinders()
     per_cyl = {}
     if c:
-        health = loop_health(c, last=WINDOW)
+        health = loop_health(c, last=task.window_cycles)
         control = summary.get("control", {})
-        per_cyl = {f"cylinder_{n}": cylinder_metrics(health, control, c, n, task.loop_on_cycle)
+        per_cyl = {f"cylinder_{n}": cylinder_metrics(health, control, c, n, task.loop_on_cycle,
+                                                     task.window_cycles)
                    for n in cylinders if f"cylinder_{n}" in health}
     complete = bool(summary["complete"]) and len(per_cyl) == len(cylinders)
     head = worst(per_cyl) if per_cyl else {

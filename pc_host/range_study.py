@@ -29,8 +29,9 @@ from pc_host.range_point import WINDOW, PointTask, run_point_or_report
 
 RPM_GRID = (1000.0, 1500.0, 2500.0, 3500.0, 4500.0, 5500.0, 6500.0)
 MAP_GRID_KPA = (35.0, 55.0, 80.0, 100.0)
-DEFAULT_CYCLES = 300
+DEFAULT_CYCLES = 600  # the loop on at 50, settled by ~110, then the 400-cycle window
 DEFAULT_LOOP_ON_CYCLE = 50
+DEFAULT_WINDOW = WINDOW
 DEFAULT_BASE_OFFSET_DEG = -6.0
 MIN_CLOSED_CYCLES = 20  # cycles with the loop on, at the least, for a settle and a window
 
@@ -45,6 +46,7 @@ class RangeConfig:
     map_kpa: tuple[float, ...] = MAP_GRID_KPA
     cycles: int = DEFAULT_CYCLES
     loop_on_cycle: int = DEFAULT_LOOP_ON_CYCLE
+    window_cycles: int = DEFAULT_WINDOW
     base_offset_deg: float = DEFAULT_BASE_OFFSET_DEG
     seed: int = 0
     cylinders: int = 1
@@ -65,6 +67,8 @@ class RangeConfig:
                 raise RangeStudyError(f"the {name} of the grid repeat a value")
         if self.loop_on_cycle < 1:
             raise RangeStudyError("the loop must switch on after at least one open-loop cycle")
+        if self.window_cycles < 1:
+            raise RangeStudyError("the metrics window needs at least one cycle")
         if self.cycles < self.loop_on_cycle + MIN_CLOSED_CYCLES:
             raise RangeStudyError(
                 f"{self.cycles} cycles leave fewer than {MIN_CLOSED_CYCLES} with the loop on "
@@ -99,7 +103,8 @@ def point_dir(top: Path, rpm: float, map_kpa: float) -> Path:
 def tasks(cfg: RangeConfig, top: Path) -> list[PointTask]:
     return [PointTask(rpm=r, map_kpa=m, cycles=cfg.cycles, loop_on_cycle=cfg.loop_on_cycle,
                       base_offset_deg=cfg.base_offset_deg, seed=cfg.seed,
-                      cylinders=cfg.cylinders, out_dir=str(point_dir(top, r, m)))
+                      cylinders=cfg.cylinders, out_dir=str(point_dir(top, r, m)),
+                      window_cycles=cfg.window_cycles)
             for r, m in cfg.points()]
 
 
@@ -189,8 +194,8 @@ def range_study(cfg: RangeConfig, jobs: int = 1, out: str | Path | None = None,
                         "ionspark run)",
             "cycles": cfg.cycles, "loop_on_cycle": cfg.loop_on_cycle,
             "base_offset_deg": cfg.base_offset_deg, "seed": cfg.seed,
-            "cylinders": cfg.cylinders, "window_cycles": WINDOW,
-            "metrics": f"loop_health over the last {WINDOW} controller-on cycles per "
+            "cylinders": cfg.cylinders, "window_cycles": cfg.window_cycles,
+            "metrics": f"loop_health over the last {cfg.window_cycles} controller-on cycles per "
                        "cylinder (the worst cylinder in the row); settle_cycles from "
                        "step_metrics of the switch-on step",
         },

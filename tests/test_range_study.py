@@ -102,6 +102,7 @@ def test_jobs_below_one_refused_by_the_library():
 
 def test_cli_defaults_are_the_study_defaults():
     for name in ("RPM_GRID", "MAP_GRID_KPA", "DEFAULT_CYCLES", "DEFAULT_LOOP_ON_CYCLE",
+                 "DEFAULT_WINDOW",
                  "DEFAULT_BASE_OFFSET_DEG"):
         assert getattr(range_cli, name) == getattr(range_study, name), name
     assert range_study.DEFAULT_CYCLES >= 300
