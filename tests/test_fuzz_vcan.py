@@ -113,7 +113,13 @@ def table(out: Path) -> dict[str, np.ndarray]:
 
 
 def late_ppp(c: dict, n: int = 60) -> float:
-    return float(np.nanmean(c["ppp_true_deg"][-n:].astype(float)))
+    """Mean true PPP of the last ``n`` cycles that burned: a misfire's (a spark
+    that missed the latch, in real time) is the compression peak near TDC,
+    which would pull the mean ~0.3 deg down per misfire of 60 and say nothing
+    about where the loop holds the PPP."""
+    ppp = c["ppp_true_deg"][-n:].astype(float)
+    burned = c["misfire"][-n:].astype(float) == 0
+    return float(np.nanmean(np.where(burned, ppp, np.nan)))
 
 
 def why(summary: dict) -> str:
