@@ -28,6 +28,19 @@ The current is the sum of three phases plus measurement noise:
   the same Saha law, I ~ p^-1/2 T^3/4 exp(-E_i/(2 k T)), between cycles, which
   makes it rise steeply with T_m and hence with load.
 
+Speed: each phase scales with what it physically follows, so the trace
+changes shape with speed without a speed parameter of its own. The ignition
+phase lasts a fixed time and so grows in crank degrees (8 deg at 1500 rpm,
+35 deg at 6500 rpm); the flame front follows the flame development, i.e. the
+burn angles in crank degrees (plant.combustion: the thesis's speed trend up to
+3500 rpm, growing as N^(1/3) beyond); the post flame follows the pressure and
+temperature of the simulated cycle. At high speed the first flame-front peak
+therefore lies inside the ignition window and only the post flame (and some
+flame-front tail) is left after it, as in the thesis's own system at that
+speed (see docs/high-speed.md for typical buffers at 1500 and 6000 rpm).
+The ion-sense circuit's DC offset and drift are added by the DAQ chain
+(plant.ion_sense), not here.
+
 A cycle's random draws live in an :class:`IonShape` (see :func:`draw_ion_shape`);
 :func:`deterministic_shape` gives the noise-free median cycle for tests. All
 functions are pure: arrays and parameter records in, arrays out.
