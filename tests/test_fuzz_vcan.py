@@ -211,7 +211,7 @@ def test_random_frames_in_a_real_time_run(vcan_channel, tmp_path):
     c = assert_whole(rc, summary, tmp_path / "fuzzed", cycles)
     # the campaign ran through the closed loop; at what rate the fuzzer's thread
     # could send depends on how much of the guest's one CPU the five nodes left it
-    # (half the nominal rate on a quiet machine, 49 % when it ran 3x slower)
+    # (over half the nominal rate on a quiet machine, 49 % once when it ran 3x slower)
     assert log.sent >= 0.2 * RATE * (cycles - 20) * 120 / 600, log.as_dict()
     # On one CPU the random traffic costs the nodes time (each frame a wake-up and a
     # system call): real time may miss more deadlines, counted, but the loop closes.
