@@ -197,6 +197,7 @@ def test_random_frames_change_nothing_in_a_lockstep_run(vcan_channel, tmp_path, 
     assert clean_summary["complete"]
 
 
+@pytest.mark.usefixtures("real_time_guest")
 def test_random_frames_in_a_real_time_run(vcan_channel, tmp_path):
     """Real time, 1 cylinder at 600 rpm (200 ms a cycle, so that a one-CPU guest, where
     every system call is slow, keeps up with the loop and 250 random frames/s): the

@@ -749,13 +749,11 @@ def test_nodes_as_threads_share_one_connection(vcan_channel, tmp_path):
     assert [int(r["cycle"]) for r in rows_of(out)] == list(range(cycles))
 
 
-def test_nodes_started_as_ionspark_commands(vcan_channel, tmp_path):
+def test_nodes_started_as_ionspark_commands(vcan_channel, tmp_path, interpreter_start_s):
     """``--spawn exec``: each node runs as the ``ionspark <node> ...`` command, as it would on
     separate machines. Skipped where interpreters start slowly (an emulated CPU: each of
     the five would take a minute to import numpy, scipy, numba and cantools)."""
-    t0 = time.monotonic()
-    subprocess.run([sys.executable, "-c", "import json, csv"], check=True, timeout=60)
-    start_s = time.monotonic() - t0
+    start_s = interpreter_start_s
     if start_s > 0.5:
         pytest.skip(f"a bare interpreter takes {start_s:.1f} s to start here (an emulated "
                     "CPU?): five nodes importing the project would take minutes")

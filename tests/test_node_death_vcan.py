@@ -26,7 +26,8 @@ import pytest
 
 import ionspark_launch  # noqa: F401 - first: python-can without asammdf (see _import_can)
 
-pytestmark = pytest.mark.vcan
+# every test here judges real-time timing: skipped, saying why, on a guest too slow
+pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("real_time_guest")]
 
 RPM = 1000.0
 CYCLE_S = 120.0 / RPM  # one engine cycle, one cylinder
