@@ -373,12 +373,12 @@ def _misfire_scan(theta, i0, ks, sd, charge, base, z, frac, fixed, expected, min
 
 
 @njit(cache=True)
-def _delay_ratio(prior, lone_ok):
+def _delay_ratio(delay_ratio_min, second_ratio_max, lone_ok):
     """The post flame's least delay after the spark, in multiples of the
     flame-front peak's found in class 1: where the ignition window can hide
     the first peak, the one found may be the second, which comes up to
     ``second_ratio_max`` times as late."""
-    return prior[4] / prior[7] if lone_ok else prior[4]
+    return delay_ratio_min / second_ratio_max if lone_ok else delay_ratio_min
 
 
 @njit(cache=True)
@@ -400,7 +400,7 @@ def _corrected_status(theta, i0, sa, r, k_noise, prior, fit_min, lone_ok):
              and prior[2] <= r[12] <= prior[3]
              and (not lone or r[14] <= prior[5])
              and (lone or not math.isfinite(ff) or ff <= ig
-                  or ppp - ig >= _delay_ratio(prior, lone_ok) * (ff - ig)))
+                  or ppp - ig >= _delay_ratio(prior[4], prior[7], lone_ok) * (ff - ig)))
     if not found or ppp < prior[6] or ppp - ig < prior[8]:
         return NO_POST_FLAME, ppp, fit
     if not theta[i0] - 1.0 <= ppp <= theta[theta.shape[0] - 1]:
@@ -670,8 +670,9 @@ class Estimator(ABC):
         ig = -cyc.spark_advance_deg
         if not math.isfinite(flame_front_deg) or flame_front_deg <= ig:
             return True
-        return ppp - ig >= float(_delay_ratio(self._prior_vector(), self._lone_ok(cyc))) * (
-            flame_front_deg - ig)
+        pr = self.prior
+        ratio = _delay_ratio(pr.delay_ratio_min, pr.second_ratio_max, self._lone_ok(cyc))
+        return ppp - ig >= ratio * (flame_front_deg - ig)
 
     def _prior_vector(self) -> np.ndarray:
         """The :class:`PostFlamePrior` as the kernels take it."""

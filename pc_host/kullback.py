@@ -654,9 +654,9 @@ def _has_valley(w, lo, t, n, frac):
 
 
 @njit(cache=True)
-def _log_parabola_vertex(theta, w, first, n, cut):
+def _log_parabola_vertex(theta, w, j, first, n, cut):
     """Vertex of the parabola fitted (least squares) to log w over the run of
-    samples above ``cut`` around the maximum of ``w[first:n]``; NaN when the
+    samples above ``cut`` around ``w[j]``, the maximum of ``w[first:n]``; NaN when the
     run has fewer than 3 samples, the parabola opens upwards or its vertex
     falls outside the run.
 
@@ -665,10 +665,6 @@ def _log_parabola_vertex(theta, w, first, n, cut):
     skew (the current follows the pressure, which falls slower than it rises)
     nor shifted when the ignition window cuts the rising flank below ``cut``.
     """
-    j = first
-    for i in range(first, n):
-        if w[i] > w[j]:
-            j = i
     lo, hi = j, j
     while lo > first and w[lo - 1] > cut:
         lo -= 1
@@ -774,10 +770,10 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, tra
         mode = 0
     # (d) PPP: centroid of class 2 above top_frac of its peak (w is 0 before lo).
     first = max(t + 1, lo)
-    peak = 0.0
+    peak, top = 0.0, first
     for i in range(first, n):
         if w[i] > peak:
-            peak = w[i]
+            peak, top = w[i], i
     cut = top_frac * peak
     num, den = 0.0, 0.0
     for i in range(first, n):
@@ -789,7 +785,7 @@ def kullback_corrected_kernel(theta, y, i0, sd, lone_ok, params, uniform, w, tra
     out[0] = num / den
     out[10] = peak
     if params[7] > 0.0:
-        vertex = _log_parabola_vertex(theta, w, first, n, params[7] * peak)
+        vertex = _log_parabola_vertex(theta, w, top, first, n, params[7] * peak)
         if math.isfinite(vertex):
             out[0] = vertex
     spread = 0.0
