@@ -1,7 +1,7 @@
 """Control quality of the host's controllers in the live loop (lockstep, virtual bus).
 
 For each controller and seed, runs through the library
-(``ionspark.main(["run", ...])``):
+(``ionspark.cli.main(["run", ...])``):
 
 * ``square-wave``      Publ. 3 Fig. 14: reference 14 <-> 20 deg every 60 cycles;
 * ``reference-steps``  Publ. 5 Fig. 14: 16 -> 14 -> 16 -> 19 -> 21 -> 16 deg;
@@ -10,7 +10,7 @@ For each controller and seed, runs through the library
                        says the thesis law answers as slowly as a step).
 
 Figures per reference step, from summary.json's ``control`` section
-(pc_host/analysis.py): cycles until the engine's mean PPP (the true PPP
+(ionspark/results/analysis.py): cycles until the engine's mean PPP (the true PPP
 through the thesis's LP filter run forward and backward, zero phase, over the
 step's own window) stays within +-1 deg of the new reference for 10 cycles,
 and over the settled rest of the step the mean PPP error and the
@@ -78,8 +78,8 @@ water = 1.0
 
 def run_one(job: tuple[str, str, int, int, str]) -> dict:
     """One live run; returns its steps and, for the figures, its cycle table."""
-    import ionspark
-    from pc_host.analysis import read_cycles
+    import ionspark.cli
+    from ionspark.results.analysis import read_cycles
 
     scenario, controller, seed, cylinders, scenario_dir = job
     source = str(Path(scenario_dir) / "water-step.toml") if scenario == "water-step" else scenario
@@ -87,7 +87,7 @@ def run_one(job: tuple[str, str, int, int, str]) -> dict:
         argv = ["run", "--scenario", source, "--controller", controller, "--seed", str(seed),
                 "--cylinders", str(cylinders), "--out", out, "--quiet", "--no-plots"]
         # one retry: a numba cache being rewritten by another process reads as truncated
-        if ionspark.main(argv) != 0 and ionspark.main(argv) != 0:
+        if ionspark.cli.main(argv) != 0 and ionspark.cli.main(argv) != 0:
             raise RuntimeError(f"run {scenario}/{controller}/seed {seed} failed")
         summary = json.loads((Path(out) / "summary.json").read_text())
         cycles = read_cycles(Path(out) / "cycles.csv")
@@ -110,7 +110,7 @@ def water_steps(c: dict) -> list[dict]:
     """Settle figures after each switch of the water, per cylinder: the step
     figures of the reference steps, with the water switches as the segments (the
     first segment, the loop pulling the base map in, is not a water step)."""
-    from pc_host.analysis import step_metrics
+    from ionspark.results.analysis import step_metrics
 
     out = []
     for cyl in sorted(set(c["cylinder"].astype(int))):
@@ -149,13 +149,12 @@ def floor_settle(scenario: str) -> dict:
     """Settle figures (zero-phase and causal) of a noise-free plant that follows
     the reference one cycle late through the rate limit (3 deg/cycle of
     spark, 0.9 deg PPP per deg)."""
-    import ionspark_launch as launch
-    from pc_host.analysis import step_metrics
 
-    ns = argparse.Namespace(scenario=scenario, cycles=None, seed=None, pace=None, rpm=None,
-                            controller=None, gain=None, cylinders=None,
-                            firing_order=None, pressure_cylinders=None)
-    sc, _ = launch.load(ns)
+    from ionspark.lab.config import load
+    from ionspark.lab.options import RunOptions
+    from ionspark.results.analysis import step_metrics
+
+    sc, _ = load(RunOptions(scenario=scenario))
     ref = np.full(sc.cycles, sc.testcell.ppp_ref_deg)
     for ev in sc.timeline:
         if getattr(ev, "ppp_ref_deg", None) is not None:
@@ -176,9 +175,9 @@ def figure(runs: dict, scenario: str, names: list[str], path: Path, span=None) -
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pc_host.analysis import segment_starts, segment_zero_phase
+    from ionspark.results.analysis import segment_starts, segment_zero_phase
+    from ionspark.results.figure_io import save_figure
     from pc_host.controller import lp_filter
-    from plant.figure_io import save_figure
 
     fig, axes = plt.subplots(len(names) + 1, 1, figsize=(10, 2.6 * (len(names) + 1)),
                              sharex=True)
@@ -223,8 +222,8 @@ def figure_water_injection(runs: dict, names: list[str], path: Path) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pc_host.plots import smooth_for_display
-    from plant.figure_io import save_figure
+    from ionspark.results.figure_io import save_figure
+    from ionspark.results.plots import smooth_for_display
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 6.4), sharex=True)
     gains = {}

@@ -7,7 +7,7 @@ Each round runs, in this process and in turn:
 * ``lockstep_1cyl`` / ``lockstep_4cyl``: ``ionspark run --scenario reference-steps``
   (plant, ECU, host, test cell and recorder as threads on one virtual bus,
   lockstep pacing) with 1 and 4 monitored cylinders, through the library
-  (``ionspark.main``); the figure is ``cylinder_cycles_per_s`` of its
+  (``ionspark.cli.main``); the figure is ``cylinder_cycles_per_s`` of its
   summary.json: cylinder-cycles over the loop's own time, the plant's first
   crank trigger to its last answered cycle. The rate over the whole run
   (``wall_cylinder_cycles_per_s``: the nodes' start-up and the recorder's
@@ -50,7 +50,10 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-import ionspark  # noqa: E402
+import ionspark.cli  # noqa: E402
+import ionspark.lab.config  # noqa: E402
+import ionspark.lab.nodes  # noqa: E402
+import ionspark.lab.options  # noqa: E402
 
 SCENARIO = "reference-steps"
 GOAL = 500.0
@@ -63,7 +66,7 @@ def lockstep(cylinders: int, engine_cycles: int) -> dict:
         argv = ["run", "--scenario", SCENARIO, "--cycles", str(engine_cycles),
                 "--cylinders", str(cylinders), "--out", out, "--quiet", "--no-plots"]
         with contextlib.redirect_stdout(io.StringIO()):
-            code = ionspark.main(argv)
+            code = ionspark.cli.main(argv)
         if code != 0:
             raise SystemExit(f"loop_speed: ionspark {' '.join(argv)} exited with {code}")
         summary = json.loads((Path(out) / "summary.json").read_text())
@@ -143,15 +146,15 @@ def stage_costs(engine_cycles: int) -> dict:
     import collections
     import functools
 
-    import ionspark_launch as launch
     import plant.node as plant_node
 
-    args = ionspark.build_parser().parse_args(
+    args = ionspark.cli.build_parser().parse_args(
         ["run", "--scenario", SCENARIO, "--cycles", str(engine_cycles), "--cylinders", "1"])
-    sc, configs = launch.load(args)
-    roles = launch.ROLES
-    peers = tuple(launch.PEER_NAMES[r] for r in roles if r != "plant")
-    nodes = {r: launch.make_node(r, sc, configs, False, None, "vcan0", peers) for r in roles}
+    sc, configs = ionspark.lab.config.load(args)
+    roles = ionspark.lab.options.ROLES
+    peers = tuple(ionspark.lab.nodes.PEER_NAMES[r] for r in roles if r != "plant")
+    nodes = {r: ionspark.lab.nodes.make_node(r, sc, configs, False, None, "vcan0", peers)
+             for r in roles}
     clock, now = time.process_time, time.monotonic
     stage: collections.Counter = collections.Counter()
 

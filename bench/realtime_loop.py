@@ -18,11 +18,11 @@ import json
 import tempfile
 from pathlib import Path
 
-import ionspark
+import ionspark.cli
 
 
 def run(out: Path, *argv: str) -> dict:
-    assert ionspark.main(["run", "--scenario", "reference-steps", *argv, "--out", str(out),
+    assert ionspark.cli.main(["run", "--scenario", "reference-steps", *argv, "--out", str(out),
                           "--quiet", "--no-plots"]) == 0
     return json.loads((out / "summary.json").read_text())
 

@@ -9,11 +9,12 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /opt/ionspark
-COPY pyproject.toml README.md ionspark.py ionspark_launch.py ./
+COPY pyproject.toml README.md ./
+COPY dbc ./dbc
 COPY plant ./plant
 COPY ecu ./ecu
 COPY pc_host ./pc_host
-COPY dbc ./dbc
+COPY ionspark ./ionspark
 RUN pip install --no-cache-dir . \
  # compile the numba kernels once, into the image
  && ionspark cycle --sa 20 --json > /dev/null

@@ -47,7 +47,7 @@ def main(out: Path = OUT) -> Path:
     fig, axes = plt.subplots(len(rows), CYCLES, figsize=(15, 3.1 * len(rows)), sharex=True)
     for ax_row, (label, engine, rpm) in zip(axes, rows, strict=True):
         cfg = engine.with_operating_point(rpm, 55.0)
-        sa = mbt(replace(cfg, burn=replace(cfg.burn, ccv=False))).spark_advance_deg
+        sa = mbt(cfg.deterministic()).spark_advance_deg
         rng, shape_rng = np.random.default_rng(11), np.random.default_rng(11)
         offset = IonOffsetDrift(IonSenseParams(), np.random.default_rng(12))
         est = get_estimator("kullback")

@@ -17,7 +17,7 @@ class EcuConfig:
     """Spark actuation limits, the closed-loop switch and the watchdog.
 
     * ``base_map`` names the feed-forward spark map: a path to a CSV written by
-      ``ionspark calibrate-map``, or "" for the map shipped in ``ecu/data``.
+      ``ionspark study base-map``, or "" for the map shipped in ``ecu/data``.
     * ``base_offset_deg`` shifts the whole map (a detuned or conservative map,
       e.g. the late spark of Publ. 2 Fig. 4).
     * The correction from the host is clamped to ``correction_*``, the total

@@ -11,8 +11,9 @@ constant 16 deg costs work away from the anchor (``ionspark study efficiency
 --rpm ...``).
 
 The table is calibrated offline from the plant's MBT search
-(:func:`calibrate`, ``python -m pc_host.reference_map`` prints it) and kept
-here as data, so the host does not import the plant at run time. Lookup is
+(:func:`ionspark.studies.reference_map.calibrate`; ``ionspark study
+reference-map`` prints it) and kept here as data, so the host does not
+import the plant. Lookup is
 bilinear, held constant outside the grid (as the ECU's base map). The
 reference the test cell commands is read as the reference at the anchor
 point (1500 rpm, 55 kPa, the thesis's operating point); the map adds how the
@@ -21,7 +22,6 @@ optimum moves away from it.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,22 +74,3 @@ class ReferenceMap:
 
 
 DEFAULT = ReferenceMap(np.array(RPM), np.array(MAP_KPA), np.array(MBT_PPP_DEG))
-
-
-def calibrate(rpm: Sequence[float] = RPM, map_kpa: Sequence[float] = MAP_KPA,
-              preset: str = "saab") -> ReferenceMap:
-    """Offline: the PPP at MBT (plant.engine.mbt, no CCV) on a speed-load grid."""
-    from dataclasses import replace
-
-    from plant.engine import EngineConfig, mbt
-
-    cfg = EngineConfig.from_preset(preset)
-    cfg = replace(cfg, burn=replace(cfg.burn, ccv=False))
-    table = [[mbt(cfg.with_operating_point(float(n), float(m))).ppp_deg for n in rpm]
-             for m in map_kpa]
-    return ReferenceMap(np.asarray(rpm, float), np.asarray(map_kpa, float), np.array(table))
-
-
-if __name__ == "__main__":
-    for row in calibrate().ppp_deg:
-        print("    (" + ", ".join(f"{v:.2f}" for v in row) + "),")

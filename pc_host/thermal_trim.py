@@ -24,7 +24,7 @@ Each cycle is compared with the nominal engine *at its own* operating point and
 PPP, so a drift of load or speed, a switch-on transient or a reference step
 does not read as heat loss. ``f0``, ``p0`` (the nominal engine held at its MBT
 PPP), ``s``, ``b`` and the scatter ratio behind ``shrink`` come from
-:func:`pc_host.trim_calibration.calibrate_map`, which runs the closed loop on
+:func:`ionspark.studies.trim_calibration.calibrate_trim_map`, which runs the closed loop on
 the plant over a calibration set of disturbances and regresses the optimal PPP
 on ``d_bar``, as a test-cell calibration would. They are data here
 (``data/thermal_trim.json``), so the host does not import the plant.
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import MISSING, dataclass, field, fields
+from pathlib import Path
 
 import numpy as np
 
@@ -164,7 +165,7 @@ def _reference_trim_max() -> float:
 @dataclass(frozen=True)
 class TrimCalibration:
     """Trim points over speed x load (rows: ``map_kpa``), looked up bilinearly,
-    as :func:`pc_host.trim_calibration.calibrate_map` found them.
+    as :func:`ionspark.studies.trim_calibration.calibrate_trim_map` found them.
 
     The trim holds off outside the grid (by more than ``rpm_tol`` /
     ``map_tol_kpa``). Within it, a cylinder's history restarts when its
@@ -340,20 +341,20 @@ class ReferenceTrim:
         return self.trim_deg
 
 
+#: The calibration shipped with the package (``ionspark study trim-calibration
+#: --write-package`` writes it; ``--out FILE`` writes one of your own).
+PACKAGE_CALIBRATION = Path(__file__).with_name("data") / "thermal_trim.json"
+
+
 def load(path=None) -> TrimCalibration:
-    """A calibration file (default: the package's ``data/thermal_trim.json``,
-    written by ``python -m pc_host.trim_calibration --write``; ``--out FILE``
-    writes one of your own). Any problem is one ``ValueError`` line naming it."""
+    """A calibration file (default: :data:`PACKAGE_CALIBRATION`). Any problem is one
+    ``ValueError`` line naming it."""
     import json
-    from importlib import resources
 
     where = "the package's data/thermal_trim.json" if path is None else str(path)
     try:
-        if path is None:
-            text = resources.files("pc_host").joinpath("data", "thermal_trim.json").read_text()
-        else:
-            with open(path) as f:
-                text = f.read()
+        with open(PACKAGE_CALIBRATION if path is None else path) as f:
+            text = f.read()
         return TrimCalibration.from_json(json.loads(text))
     except RecursionError:  # json nests arbitrarily deep
         raise ValueError(f"thermal trim calibration {where}: nested too deep") from None

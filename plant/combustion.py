@@ -16,11 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant.params import BurnModel, Environment
+from plant.params import MIN_BURN_ANGLE_DEG, BurnModel, Environment
 
 LN_09 = math.log(1.0 - 0.10)
 LN_015 = math.log(1.0 - 0.85)
-MIN_BURN_ANGLE_DEG = 3.0
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,11 @@ class EngineConfig:
             return self  # frozen: the same point is this very config
         return replace(self, operating_point=OperatingPoint(rpm=rpm, map_kpa=map_kpa))
 
+    def deterministic(self) -> EngineConfig:
+        """The same engine without cycle-to-cycle variation: every cycle burns at the
+        mean burn angles (the engine MBT searches and calibrations run on)."""
+        return replace(self, burn=replace(self.burn, ccv=False))
+
     def cycle_heat_release(self) -> HeatReleaseParams:
         """Model parameters at this operating point and environment.
 

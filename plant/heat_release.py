@@ -38,13 +38,12 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from plant.geometry import dvolume, volume, wall_area_m2
-from plant.params import EngineGeometry, HeatReleaseParams
+from plant.params import PEG_METHODS, EngineGeometry, HeatReleaseParams
 from plant.pressure import simulate_cycle
 from plant.traces import PressureTrace, TraceError, check_coverage
 
 MFB_LEVELS = (0.10, 0.45, 0.50, 0.85)
 ZERO_WINDOW_DEG = 80.0  # Publ. 6 Sec. 2.7
-PEG_METHODS = ("model", "polytropic")
 PIVC_FIT_DEG = 10.0  # the IVC datum: quadratic fit of the first 10 deg of the trace
 
 
@@ -369,64 +368,6 @@ def analyse(trace: PressureTrace, geometry: EngineGeometry, hr: HeatReleaseParam
         pivc_pa=float(datum), peg="given" if sensor.offset_pa is not None else sensor.peg)
 
 
-def plot_heat_release(path: str, result: HeatReleaseResult, truth: dict | None = None,
-                      title: str = "") -> None:
-    """Pressure, gross heat release and MFB of an analysis; ``truth`` (optional)
-    holds ``theta_deg`` and any of ``qch_j``, ``xb``, ``pressure_pa``, ``mfb_deg``
-    to draw the known answer beside it, and then a panel of the differences."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    r = result
-    diff = truth is not None and "xb" in truth
-    fig, axes = plt.subplots(4 if diff else 3, 1, figsize=(7, 10 if diff else 8), sharex=True)
-    ax = axes[0]
-    ax.plot(r.theta_deg, r.pressure_pa * 1e-5, "k", lw=1, label="corrected measured p")
-    if truth and "pressure_pa" in truth:
-        ax.plot(truth["theta_deg"], truth["pressure_pa"] * 1e-5, "--", color="tab:red",
-                lw=0.9, label="true p")
-    ax.set_ylabel("pressure [bar]")
-    ax.legend(fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=8)
-    ax = axes[1]
-    ax.plot(r.theta_deg, r.qch_j, "k", lw=1, label=f"recovered Q_ch (max {r.qch_total_j:.0f} J)")
-    if truth and "qch_j" in truth:
-        ax.plot(truth["theta_deg"], truth["qch_j"], "--", color="tab:red", lw=0.9,
-                label="true Q_ch")
-    ax.set_ylabel("gross heat release [J]")
-    ax.legend(fontsize=8)
-    ax = axes[2]
-    ax.plot(r.theta_deg, r.xb, "k", lw=1, label="recovered x_b")
-    if truth and "xb" in truth:
-        ax.plot(truth["theta_deg"], truth["xb"], "--", color="tab:red", lw=0.9,
-                label="true x_b")
-    for level, angle in r.mfb_deg.items():
-        if math.isfinite(angle):
-            ax.plot([angle], [level], "o", ms=4, color="k")
-    if truth and "mfb_deg" in truth:
-        for level, angle in truth["mfb_deg"].items():
-            ax.plot([angle], [level], "x", ms=6, color="tab:red")
-    text = f"recovered: Δθd {r.dtd_deg:.2f}°, Δθb {r.dtb_deg:.2f}°, MFB50 {r.mfb_deg[0.5]:.2f}°"
-    if truth and "dtd_deg" in truth:
-        text += (f"\ntrue:        Δθd {truth['dtd_deg']:.2f}°, Δθb {truth['dtb_deg']:.2f}°, "
-                 f"MFB50 {truth['mfb_deg'][0.5]:.2f}°")
-    ax.text(0.02, 0.95, text, transform=ax.transAxes, fontsize=8, va="top")
-    ax.set_ylabel("mass fraction burned")
-    ax.legend(fontsize=8, loc="lower right")
-    if diff:
-        ax = axes[3]
-        xb_true = np.interp(r.theta_deg, truth["theta_deg"], truth["xb"])
-        ax.plot(r.theta_deg, 100.0 * (r.xb - xb_true), "k", lw=0.8,
-                label="x_b recovered - true")
-        ax.axhline(0.0, color="0.6", lw=0.6)
-        ax.set_ylabel("x_b error [%]")
-        ax.legend(fontsize=8)
-    from plant.plots import save_crank_angle_figure
-
-    save_crank_angle_figure(fig, axes, path)
 
 
 @dataclass(frozen=True)
@@ -475,32 +416,5 @@ def measured_plant_trace(config, spark_advance_deg: float | None, rng: np.random
                             sensor.gain, theta0_deg)
 
 
-def roundtrip_figure(path: str, spark_advance_deg: float = 22.0, seed: int = 3) -> dict:
-    """The README/bench figure: a plant cycle (Table 3, CCV) through the plant's sensor
-    chain with a 0.5 deg phasing error, analysed back; returns the errors."""
-    from plant.engine import EngineConfig
-
-    cfg = EngineConfig.from_preset("table3")
-    m = measured_plant_trace(cfg, spark_advance_deg, np.random.default_rng(seed),
-                             theta0_deg=0.5)
-    r = analyse(m.trace, cfg.geometry, cfg.cycle_heat_release(), cfg.operating_point.rpm,
-                SensorModel(theta0_deg=0.5), ignition_deg=-spark_advance_deg)
-    tr, res = m.cycle.trace, m.cycle.result
-    truth = {"theta_deg": tr.theta_deg, "pressure_pa": tr.pressure_pa, "qch_j": tr.chemical_j,
-             "xb": tr.xb, "dtd_deg": res.dtd_deg, "dtb_deg": res.dtb_deg,
-             "mfb_deg": {0.10: res.mfb10_deg, 0.45: res.mfb45_deg, 0.50: res.mfb50_deg,
-                         0.85: res.mfb85_deg}}
-    plot_heat_release(path, r, truth, title=(
-        f"plant cycle (Table 3, CCV), 2300 rpm, SA {spark_advance_deg:g}° BTDC, recorded at "
-        f"1°/sample\nsensor: offset {m.offset_pa * 1e-5:+.3f} bar (pegged), 0.01 bar noise, "
-        f"leakage τc 2.2 s, phasing θ0 0.5° (given)"))
-    return {"dtd_err_deg": r.dtd_deg - res.dtd_deg, "dtb_err_deg": r.dtb_deg - res.dtb_deg,
-            "mfb50_err_deg": r.mfb_deg[0.5] - res.mfb50_deg,
-            "p0_err_pa": r.offset_pa - m.offset_pa}
 
 
-if __name__ == "__main__":  # python -m plant.heat_release bench/figures/heat_release_roundtrip.png
-    import sys
-
-    print(roundtrip_figure(sys.argv[1] if len(sys.argv) > 1
-                           else "bench/figures/heat_release_roundtrip.png"))

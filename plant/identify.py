@@ -54,13 +54,18 @@ from plant.heat_release import (
     undo_leakage,
     with_clearance,
 )
-from plant.params import EngineGeometry, HeatReleaseParams
+from plant.params import (
+    COMPRESSION_RATIO_RANGE,
+    IDENTIFY_PARAMETERS,
+    IDENTIFY_RESIDUALS,
+    IDENTIFY_VALUE_RANGES,
+    EngineGeometry,
+    HeatReleaseParams,
+)
 from plant.pressure import simulate_cycle
 from plant.sensors import leakage_drift_pa
 from plant.traces import PressureTrace, check_coverage
 
-PARAMETERS = ("gamma300", "theta0_deg", "p0_pa", "pivc_pa", "gain", "c1", "tw_k", "tivc_k",
-              "vc_m3", "vcr_m3")
 # Approximate sizes, Publ. 6 Table 2 (V_cr: 0.5 % of V_c)
 SIZES = {"gamma300": 1.35, "c1": 1.0, "theta0_deg": 1.0, "vc_m3": 6.3e-5,
          "vcr_m3": 0.005 * 6.3e-5, "p0_pa": 0.1e5, "gain": 1.0, "tw_k": 450.0,
@@ -71,34 +76,19 @@ IDENTIFIABLE = ("gamma300", "theta0_deg", "p0_pa", "pivc_pa")
 # The order in which Publ. 6 Sec. 5.1 removed them; used to break near-ties
 REMOVAL_ORDER = ("gain", "tivc_k", "vcr_m3", "c1", "p0_pa", "tw_k", "theta0_deg", "vc_m3",
                  "pivc_pa", "gamma300")
-RESIDUALS = ("pressure", "heat-release")
 EDGE_MARGIN_DEG = 3.0  # samples kept inside [IVC, EVO] by this much: room for theta0
 TIE_FRACTION = 0.8  # components within 20 % of the largest count as a tie
 PENALTY = 1e9  # residual of a parameter point where the model is undefined
 TEMP_RANGE_K = (150.0, 2000.0)  # T_w, T_ivc outside this are not the model's gas and walls
 MAX_NFEV_PER_PARAMETER = 25
-# The range of a value the caller gives a parameter (fixed, or the start of a
-# free one): inside the domain of _valid with room to move, and the same ranges
-# as the engine's own options (plant/cli.py OPTION_RANGES). (low, high, unit)
-VALUE_RANGES: dict[str, tuple[float, float, str]] = {
-    "gamma300": (1.1, 1.45, ""),
-    "theta0_deg": (-2.5, 2.5, "deg"),  # the fit's window keeps 3 deg inside IVC-EVO
-    "p0_pa": (-5e5, 5e5, "Pa"),
-    "pivc_pa": (5e3, 5e5, "Pa"),
-    "gain": (0.2, 5.0, ""),
-    "c1": (0.0, 10.0, ""),
-    "tw_k": (300.0, 700.0, "K"),
-    "tivc_k": (250.0, 600.0, "K"),
-}
-COMPRESSION_RATIO_RANGE = (4.0, 25.0)  # sets the range of vc_m3
 VCR_FRACTION_RANGE = (0.0, 0.10)  # of V_c: the range of vcr_m3
 
 
 def residual_parameters(residual: str) -> tuple[str, ...]:
     """The parameters a residual depends on."""
-    if residual not in RESIDUALS:
-        raise ValueError(f"unknown residual {residual!r} ({', '.join(RESIDUALS)})")
-    return PARAMETERS if residual == "pressure" else tuple(n for n in PARAMETERS
+    if residual not in IDENTIFY_RESIDUALS:
+        raise ValueError(f"unknown residual {residual!r} ({', '.join(IDENTIFY_RESIDUALS)})")
+    return IDENTIFY_PARAMETERS if residual == "pressure" else tuple(n for n in IDENTIFY_PARAMETERS
                                                             if n != "pivc_pa")
 
 
@@ -132,9 +122,9 @@ def nominal_parameters(model: MotoredModel, trace: PressureTrace,
     p0 from a polytropic pegging (κ = γ300) over the first 80 deg after IVC and
     p_ivc from the corrected trace at IVC."""
     fixed = dict(fixed or {})
-    unknown = set(fixed) - set(PARAMETERS)
+    unknown = set(fixed) - set(IDENTIFY_PARAMETERS)
     if unknown:
-        raise ValueError(f"unknown parameter(s) {sorted(unknown)} (known: {', '.join(PARAMETERS)})")
+        raise ValueError(f"unknown parameter(s) {sorted(unknown)} (known: {', '.join(IDENTIFY_PARAMETERS)})")
     g, hr = model.geometry, model.heat_release
     th = {"gamma300": hr.gamma300, "theta0_deg": 0.0, "gain": 1.0, "c1": hr.c1,
           "tw_k": hr.t_w_k, "tivc_k": hr.t_ivc_k, "vc_m3": g.clearance_m3,
@@ -151,7 +141,7 @@ def nominal_parameters(model: MotoredModel, trace: PressureTrace,
         p = (trace.pressure_pa - p0) / th["gain"]
         pivc = pivc_from_trace(theta, p, g.ivc_deg)
     th["pivc_pa"] = pivc
-    return {n: float(th[n]) for n in PARAMETERS}
+    return {n: float(th[n]) for n in IDENTIFY_PARAMETERS}
 
 
 def sample_window(model: MotoredModel, trace: PressureTrace, theta0_deg: float) -> np.ndarray:
@@ -175,7 +165,7 @@ def predicted_pressure(model: MotoredModel, theta_rec: np.ndarray,
 
 
 def value_range(name: str, model: MotoredModel) -> tuple[float, float, str]:
-    """(low, high, unit) of a value given for parameter ``name`` (see VALUE_RANGES);
+    """(low, high, unit) of a value given for parameter ``name`` (see IDENTIFY_VALUE_RANGES);
     the volumes' follow the model's displacement and clearance volume."""
     if name == "vc_m3":
         vd = model.geometry.displacement_m3
@@ -185,9 +175,9 @@ def value_range(name: str, model: MotoredModel) -> tuple[float, float, str]:
         vc = model.geometry.clearance_m3
         lo_f, hi_f = VCR_FRACTION_RANGE
         return lo_f * vc, hi_f * vc, f"m^3 ({100 * lo_f:g}-{100 * hi_f:g} % of V_c)"
-    if name not in VALUE_RANGES:
-        raise ValueError(f"unknown parameter {name!r} (known: {', '.join(PARAMETERS)})")
-    return VALUE_RANGES[name]
+    if name not in IDENTIFY_VALUE_RANGES:
+        raise ValueError(f"unknown parameter {name!r} (known: {', '.join(IDENTIFY_PARAMETERS)})")
+    return IDENTIFY_VALUE_RANGES[name]
 
 
 def outside_domain(th: Mapping[str, float]) -> list[str]:
@@ -408,7 +398,7 @@ def identify(model: MotoredModel, traces: Sequence[PressureTrace], free: Sequenc
             raise ValueError(f"{label}: the starting point is outside the model's domain "
                              f"({shown}); give other values (--set)")
         fits.append(fit(model, tr, free, start, residual))
-    names = list(PARAMETERS)
+    names = list(IDENTIFY_PARAMETERS)
     est = {n: float(np.mean([f.estimates[n] for f in fits])) for n in names}
     std = {n: float(np.std([f.estimates[n] for f in fits], ddof=1)) if len(fits) > 1 else 0.0
            for n in names}
@@ -485,67 +475,5 @@ def systematic(model: MotoredModel, traces: Sequence[PressureTrace],
     return steps
 
 
-def identification_figure(path: str, seed: int = 0) -> list[dict]:
-    """The bench figure: a plant motored cycle (gamma300 1.36 against the preset's 1.34,
-    theta0 0.5 deg, the plant's sensor chain) fitted with the identifiable set, its
-    pressure residual with the static and the dynamic sensor model, and κ⁻¹ and
-    V_N along the elimination procedure of Sec. 4.3. Returns the steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from plant.engine import EngineConfig
-    from plant.figure_io import save_figure
-    from plant.heat_release import measured_plant_trace
-
-    base = EngineConfig.from_preset("table3")
-    cfg = replace(base, heat_release=replace(base.heat_release, gamma300=1.36))
-    m = measured_plant_trace(cfg, None, np.random.default_rng(seed), theta0_deg=0.5)
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 7.5))
-    for tau, color, label in ((None, "k", "static sensor model (eq. 8)"),
-                              (2.2, "tab:blue", "with leakage, τc 2.2 s (eq. 9)")):
-        model = MotoredModel(cfg.geometry, base.cycle_heat_release(), 2300.0, tau_c_s=tau)
-        f = fit(model, m.trace, IDENTIFIABLE)
-        r = Residual(model, m.trace, "pressure")
-        res = r(f.estimates)
-        e = f.estimates
-        th = r.theta_rec + e["theta0_deg"]
-        a1.plot(th, res * 1e-5, color=color, lw=0.5, alpha=0.3)
-        smooth = np.convolve(res, np.ones(15) / 15.0, mode="same")[7:-7]
-        a1.plot(th[7:-7], smooth * 1e-5, color=color, lw=1.6,
-                label=f"{label}: γ300 {e['gamma300']:.4f}, θ0 {e['theta0_deg']:.3f}°, "
-                      f"p_ivc {e['pivc_pa'] * 1e-5:.4f} bar")
-    a1.axhline(0.0, color="0.6", lw=0.6)
-    a1.set_ylabel("residual C p(θ+θ0) + p0 − p_m [bar]\n(thin: per sample, bold: 15° mean)",
-                  fontsize=8)
-    a1.set_xlabel("crank angle [° ATDC]")
-    a1.set_title("motored plant cycle, 2300 rpm, 0.5 bar: truth γ300 1.36, θ0 0.5°, "
-                 "p_ivc 0.5 bar;\nfree γ300, θ0, p0, p_ivc (C known), noise 0.01 bar",
-                 fontsize=8)
-    a1.legend(fontsize=7, loc="upper left")
-    model = MotoredModel(cfg.geometry, base.cycle_heat_release(), 2300.0)
-    steps = systematic(model, [m.trace])
-    k = np.arange(len(steps))
-    a2.semilogy(k, [s.rcond for s in steps], "ko-", ms=4, label="κ⁻¹ of H = J_xᵀJ_x")
-    for i, s in enumerate(steps):
-        if s.removed:
-            a2.annotate(f"−{s.removed}", (i, s.rcond), textcoords="offset points",
-                        xytext=(4, -10), fontsize=7)
-    a2.set_xticks(k, [str(len(s.free)) for s in steps])
-    a2.set_xlabel("free parameters (elimination procedure, Publ. 6 Sec. 4.3)")
-    a2.set_ylabel("reciprocal condition number")
-    b2 = a2.twinx()
-    b2.semilogy(k, [s.loss for s in steps], "s--", color="tab:red", ms=3, lw=0.8)
-    b2.set_ylabel("loss V_N [Pa²]", color="tab:red")
-    a2.legend(fontsize=8, loc="lower right")
-    save_figure(fig, path, dpi=110)
-    return [s.to_dict() for s in steps]
 
 
-if __name__ == "__main__":  # python -m plant.identify bench/figures/heat_release_identify.png
-    import sys
-
-    for step in identification_figure(sys.argv[1] if len(sys.argv) > 1
-                                      else "bench/figures/heat_release_identify.png"):
-        print(len(step["free"]), f"{step['rcond']:.3g}", f"{step['loss']:.5g}", step["removed"])

@@ -1,7 +1,7 @@
 """Optimal spark advance and the combustion descriptors at it (Publ. 7 Sec. 6-9).
 
 Pure functions over :mod:`plant.engine`; the study that runs them over the
-thesis's ranges is :mod:`plant.optimal_spark_study`.
+thesis's ranges is :mod:`ionspark.studies.optimal_spark`.
 
 * MBT (Publ. 7 Sec. 6): the ignition angle that maximises the work IVC->EVO,
   ``plant.engine.mbt`` (golden section to 0.01 deg), with *fixed* burn angles:

@@ -246,6 +246,8 @@ class ModelLimits:
 
 
 LIMITS = ModelLimits()
+#: The floor of a drawn burn angle, deg: cycle-to-cycle variation never makes a phase shorter.
+MIN_BURN_ANGLE_DEG = 3.0
 
 
 @dataclass(frozen=True)
@@ -300,3 +302,29 @@ def override(record, **changes):
     if unknown:
         raise ValueError(f"unknown parameter(s) {sorted(unknown)} for {type(record).__name__}")
     return replace(record, **{k: v for k, v in changes.items() if v is not None})
+
+
+# ------------------------------------------------------------------ analysis of measured traces
+#: Pressure units a measured trace may come in, Pa per unit.
+PA_PER_UNIT = {"pa": 1.0, "kpa": 1e3, "bar": 1e5, "mbar": 1e2, "mpa": 1e6, "hpa": 1e2}
+#: Pegging (absolute-pressure) methods of the heat-release analysis.
+PEG_METHODS = ("model", "polytropic")
+#: Parameters of the motored-cycle identification (Publ. 6 Table 2).
+IDENTIFY_PARAMETERS = ("gamma300", "theta0_deg", "p0_pa", "pivc_pa", "gain", "c1", "tw_k", "tivc_k",
+              "vc_m3", "vcr_m3")
+#: Residuals the identification minimises (Publ. 6 eqs. 12 and 11).
+IDENTIFY_RESIDUALS = ("pressure", "heat-release")
+# The range of a value the caller gives a parameter (fixed, or the start of a
+# free one): inside the domain of _valid with room to move, and the same ranges
+# as the engine's own options (ionspark/cli/engine.py OPTION_RANGES). (low, high, unit)
+IDENTIFY_VALUE_RANGES: dict[str, tuple[float, float, str]] = {
+    "gamma300": (1.1, 1.45, ""),
+    "theta0_deg": (-2.5, 2.5, "deg"),  # the fit's window keeps 3 deg inside IVC-EVO
+    "p0_pa": (-5e5, 5e5, "Pa"),
+    "pivc_pa": (5e3, 5e5, "Pa"),
+    "gain": (0.2, 5.0, ""),
+    "c1": (0.0, 10.0, ""),
+    "tw_k": (300.0, 700.0, "K"),
+    "tivc_k": (250.0, 600.0, "K"),
+}
+COMPRESSION_RATIO_RANGE = (4.0, 25.0)  # sets the range of vc_m3

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-PA_PER_UNIT = {"pa": 1.0, "kpa": 1e3, "bar": 1e5, "mbar": 1e2, "mpa": 1e6, "hpa": 1e2}
+from plant.params import PA_PER_UNIT
+
 DEFAULT_PRESSURE_NAMES = ("pressure_pa", "pressure_bar", "pressure")
 DEFAULT_ANGLE_NAMES = ("crank_angle_deg", "crank_angle", "angle_deg", "angle")
 DEFAULT_CYCLE_NAMES = ("cycle", "cycle_index", "cycle_number")

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from pc_host.analysis import segment_zero_phase, step_metrics, zero_phase_lp
+from ionspark.results.analysis import segment_zero_phase, step_metrics, zero_phase_lp
 
 
 def test_first_order_step_settles_when_the_lp_filtered_ppp_enters_the_band():

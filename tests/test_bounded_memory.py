@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from dbc import Encoder
-from pc_host import analysis
-from pc_host.analysis import read_cycles
-from pc_host.recorder import COLUMNS, RecorderNode
+from ionspark.recorder import COLUMNS, RecorderNode
+from ionspark.results import analysis
+from ionspark.results.analysis import read_cycles
 from pc_host.stats import RELATIVE_RESOLUTION, LogHistogram, RunningMoments
 
 ENC = Encoder()
@@ -175,10 +175,10 @@ def test_run_status_lines_add_up_to_the_run(tmp_path):
     latency counts of the intervals add up to its estimates, and the table is whole."""
     import json
 
-    import ionspark
+    import ionspark.cli
 
     out, status = tmp_path / "out", tmp_path / "status.jsonl"
-    assert ionspark.main(["run", "--scenario", "controller-on", "--cycles", "400", "--out",
+    assert ionspark.cli.main(["run", "--scenario", "controller-on", "--cycles", "400", "--out",
                           str(out), "--quiet", "--no-plots", "--status", str(status),
                           "--status-period", "0.1"]) == 0
     lines = [json.loads(x) for x in status.read_text().splitlines()]

@@ -98,13 +98,13 @@ def test_report_lists_every_case():
      "--pressure-cylinders must be within 0..4"),
     (["busload", "--bitrate", "-1"], "--bitrate: -1 is not positive"),
     (["busload", "--classic", "--data-bitrate", "5000000"], "a classic bus has one bit rate"),
-    (["calibrate-map", "--preset", "nope"], "--preset: invalid choice: 'nope'"),
+    (["study", "base-map", "--preset", "nope"], "--preset: invalid choice: 'nope'"),
 ])
 def test_bad_bus_and_map_options_are_one_line(argv, needle, capsys):
-    import ionspark
+    import ionspark.cli
 
     try:
-        rc = ionspark.main(argv)
+        rc = ionspark.cli.main(argv)
     except SystemExit as exc:  # argparse's errors exit from the parser
         rc = exc.code
     assert rc == 2
@@ -113,18 +113,18 @@ def test_bad_bus_and_map_options_are_one_line(argv, needle, capsys):
 
 
 def test_a_bus_of_ones_own_gets_the_whole_table(capsys):
-    import ionspark
+    import ionspark.cli
 
-    assert ionspark.main(["busload", "--classic", "--bitrate", "1000000"]) in (0, None)
+    assert ionspark.cli.main(["busload", "--classic", "--bitrate", "1000000"]) in (0, None)
     rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("classic 1000k")]
     assert len(rows) == 12  # 1, 4, 6 and 8 cylinders x 1000, 3000, 6000 rpm
 
 
 def test_calibrate_map_refuses_an_output_it_cannot_write_before_it_starts(tmp_path, capsys):
-    import ionspark
+    import ionspark.cli
 
     for out, needle in ((tmp_path, "is a directory"), (tmp_path / "no" / "m.csv", "no directory")):
-        assert ionspark.main(["calibrate-map", "--out", str(out)]) == 2
+        assert ionspark.cli.main(["study", "base-map", "--out", str(out)]) == 2
         [line] = capsys.readouterr().err.strip().splitlines()
         assert needle in line
     assert list(tmp_path.iterdir()) == []  # nothing left behind

@@ -15,17 +15,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import ionspark
-from plant import cli as plant_cli
-from plant import identify as idm
-from plant.params import PRESETS
+import ionspark.cli
+from ionspark.cli import engine as plant_cli
+from plant.params import COMPRESSION_RATIO_RANGE, PRESETS
 from plant.traces import TraceError, select_cycles
 
 
 def one_line_error(capsys, *argv: str) -> str:
     """Run the CLI in-process: exit 2, nothing on stdout, exactly one stderr line."""
     try:
-        rc = ionspark.main(list(argv))
+        rc = ionspark.cli.main(list(argv))
     except SystemExit as exc:  # argparse's errors exit
         rc = exc.code
     out, err = capsys.readouterr()
@@ -57,8 +56,8 @@ def traces(tmp_path_factory) -> dict[str, Path]:
     """A fired and a motored plant cycle as CSV, and a CSV with a 200 kB field."""
     d = tmp_path_factory.mktemp("traces")
     fired, motored = d / "c.csv", d / "m.csv"
-    assert ionspark.main(["cycle", "--sa", "22", "--csv", str(fired)]) == 0
-    assert ionspark.main(["cycle", "--motored", "--csv", str(motored)]) == 0
+    assert ionspark.cli.main(["cycle", "--sa", "22", "--csv", str(fired)]) == 0
+    assert ionspark.cli.main(["cycle", "--motored", "--csv", str(motored)]) == 0
     long = d / "longline.csv"
     long.write_text("crank_angle_deg,pressure_pa\n1," + "9" * 200_000 + "\n")
     return {"fired": fired, "motored": motored, "long": long}
@@ -119,7 +118,7 @@ def test_presets_lie_inside_the_option_ranges():
                   "--vcr-pct": 100.0 * hr.vcr_frac, "--qin": hr.qin_j, "--t-ivc": hr.t_ivc_k,
                   "--t-wall": hr.t_w_k, "--solver-step": 1.0}
         plant_cli.check_option_ranges(values)
-        lo, hi = idm.COMPRESSION_RATIO_RANGE
+        lo, hi = COMPRESSION_RATIO_RANGE
         assert lo <= preset.geometry.compression_ratio <= hi
 
 
@@ -164,7 +163,7 @@ def test_save_figure_refuses_before_writing(tmp_path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from plant.figure_io import save_figure
+    from ionspark.results.figure_io import save_figure
 
     fig = plt.figure()
     with pytest.raises(ValueError, match=r"x\.txt.*png"):
@@ -237,24 +236,25 @@ def test_identify_values_outside_the_model(capsys, traces, extra, needle):
     assert needle in line
 
 
-# --- 9. calibrate-map -------------------------------------------------------------------------
+# --- 9. study base-map -------------------------------------------------------------------------
 
 @pytest.mark.parametrize("argv,needle", [(["--preset", "nope"], "nope"),
                                          (["--margin", "-100"], "--margin"),
                                          (["--margin", "1e300"], "--margin")])
 def test_calibrate_map_request(capsys, tmp_path, argv, needle):
     out = tmp_path / "map.csv"
-    assert needle in one_line_error(capsys, "calibrate-map", "--out", str(out), *argv)
+    assert needle in one_line_error(capsys, "study", "base-map", "--out", str(out), *argv)
     assert list(tmp_path.iterdir()) == []
 
 
-def test_calibrate_map_function_refuses_too():
-    from ecu.calibrate import calibrate_map
+def test_base_map_function_refuses_too_with_a_library_error():
+    """The library says ValueError; only the command line turns it into exit 2."""
+    from ionspark.studies.base_map import base_map_from_mbt
 
-    with pytest.raises(ionspark.UsageError, match="unknown preset"):
-        calibrate_map(preset="nope")
-    with pytest.raises(ionspark.UsageError, match="--margin"):
-        calibrate_map(margin_deg=float("nan"))
+    with pytest.raises(ValueError, match="unknown preset"):
+        base_map_from_mbt(preset="nope")
+    with pytest.raises(ValueError, match="--margin"):
+        base_map_from_mbt(margin_deg=float("nan"))
 
 
 # --- 10. cycle --csv -------------------------------------------------------------------------

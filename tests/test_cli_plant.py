@@ -8,14 +8,14 @@ import sys
 
 import pytest
 
-import ionspark
+import ionspark.cli
 
 CYCLE_KEYS = {"ppp_deg", "mfb10_deg", "mfb45_deg", "mfb50_deg", "mfb85_deg", "pr50_deg",
               "work_j", "imep_bar", "torque_nm", "pmax_bar", "dtd_deg", "dtb_deg"}
 
 
 def run_json(capsys, *argv):
-    assert ionspark.main([*argv, "--json"]) == 0
+    assert ionspark.cli.main([*argv, "--json"]) == 0
     return json.loads(capsys.readouterr().out)
 
 
@@ -51,7 +51,7 @@ def test_motored_cycle_json_has_nulls_not_nan(capsys):
 def test_cycle_csv_and_plot(tmp_path, capsys):
     trace = tmp_path / "c.csv"
     png = tmp_path / "c.png"
-    assert ionspark.main(["cycle", "--sa", "20", "--csv", str(trace), "--plot", str(png)]) == 0
+    assert ionspark.cli.main(["cycle", "--sa", "20", "--csv", str(trace), "--plot", str(png)]) == 0
     rows = list(csv.DictReader(trace.read_text().splitlines()))
     assert {"crank_angle_deg", "pressure_pa"} <= rows[0].keys()
     assert float(rows[0]["crank_angle_deg"]) == -127.0

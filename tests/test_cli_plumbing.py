@@ -1,6 +1,6 @@
 """The command line's plumbing: node commands and JSON output.
 
-Nodes run as processes get every setting of the run (ionspark_launch.node_argv).
+Nodes run as processes get every setting of the run (ionspark.lab.spawn.node_argv).
 
 A run option that node_argv does not pass on is silently replaced by its
 default in the node processes (socketcan, udp_multicast, ...): the adaptive
@@ -11,8 +11,7 @@ and parse back to the same value there.
 
 from __future__ import annotations
 
-import ionspark
-import ionspark_launch as launch
+import ionspark.cli
 
 RUN = ["run", "--scenario", "controller-on", "--pace", "lockstep", "--cylinders", "6",
        "--firing-order", "1-5-3-6-2-4", "--pressure-cylinders", "1", "--cycles", "12",
@@ -25,10 +24,10 @@ SETTINGS = ("scenario", "pace", "cylinders", "firing_order", "pressure_cylinders
 
 
 def test_every_run_setting_reaches_every_node_command(tmp_path):
-    parser = ionspark.build_parser()
+    parser = ionspark.cli.build_parser()
     run_args = parser.parse_args(RUN)
-    for role in launch.COMMANDS:
-        argv = launch.node_argv(role, run_args, tmp_path / role)
+    for role in ionspark.lab.spawn.COMMANDS:
+        argv = ionspark.lab.spawn.node_argv(role, run_args, tmp_path / role)
         assert argv[1:3] == ["-m", "ionspark"]
         node_args = parser.parse_args(argv[3:])
         for name in SETTINGS:
@@ -36,13 +35,13 @@ def test_every_run_setting_reaches_every_node_command(tmp_path):
 
 
 def test_json_output_takes_numpy_arrays_and_scalars():
-    """ionspark.jsonable: what --json prints (arrays raised on .item())."""
+    """ionspark.jsonable.jsonable: what --json prints (arrays raised on .item())."""
     import json
 
     import numpy as np
 
     obj = {"a": np.array([1.0, np.nan, 3.0]), "b": np.float32(2.5), "c": (np.int64(4),),
            "d": np.array([[1, 2], [3, 4]]), "e": float("inf"), "f": "text"}
-    assert json.loads(json.dumps(ionspark.jsonable(obj), allow_nan=False)) == {
+    assert json.loads(json.dumps(ionspark.jsonable.jsonable(obj), allow_nan=False)) == {
         "a": [1.0, None, 3.0], "b": 2.5, "c": [4], "d": [[1, 2], [3, 4]], "e": None,
         "f": "text"}

@@ -9,8 +9,8 @@ import can
 import numpy as np
 import pytest
 
-import ionspark
-import ionspark_launch
+import ionspark.cli
+import ionspark.lab.buses
 from dbc import Encoder, load_database
 from plant.params import FIRING_ORDERS, SAAB_23, FiringOrderError, engine_of
 
@@ -35,7 +35,7 @@ def run(tmp_path: Path, *argv: str):
     scenario = tmp_path / "late-map.toml"
     scenario.write_text(SCENARIO)
     out = tmp_path / "out"
-    assert ionspark.main(["run", "--scenario", str(scenario), *argv, "--out", str(out),
+    assert ionspark.cli.main(["run", "--scenario", str(scenario), *argv, "--out", str(out),
                           "--quiet", "--no-plots"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     with open(out / "cycles.csv", newline="") as f:
@@ -80,7 +80,7 @@ def test_a_bad_firing_order_is_refused_saying_what_is_wrong(order, cylinders, ne
     (["--cylinders", "4", "--pressure-cylinders", "5"], "the engine has cylinders 1-4"),
 ])
 def test_bad_engines_on_the_command_line_are_one_line(tmp_path, capsys, argv, needle):
-    assert ionspark.main(["run", *argv, "--cycles", "5", "--out", str(tmp_path),
+    assert ionspark.cli.main(["run", *argv, "--cycles", "5", "--out", str(tmp_path),
                           "--quiet", "--no-plots"]) == 2
     [line] = capsys.readouterr().err.strip().splitlines()
     assert needle in line
@@ -91,9 +91,9 @@ def test_every_node_rejects_frames_about_cylinders_the_engine_has_not(tmp_path):
     args = argparse.Namespace(scenario="controller-on", cycles=3, seed=None, pace=None,
                               rpm=None, controller=None, gain=None, cylinders=6,
                               firing_order=None, pressure_cylinders=None)
-    sc, configs = ionspark_launch.load(args)
+    sc, configs = ionspark.lab.config.load(args)
     for role in ("ecu", "host", "testcell", "recorder"):
-        node = ionspark_launch.make_node(role, sc, configs, False, tmp_path, "vcan0", ())
+        node = ionspark.lab.nodes.make_node(role, sc, configs, False, tmp_path, "vcan0", ())
         node.start(0.0)
         for cylinder, faults in ((6, 0), (7, 1), (8, 2)):
             node.on_frame(ENC.encode("EngineState", {
@@ -151,12 +151,12 @@ def test_a_realtime_run_the_bus_cannot_carry_is_refused_before_it_starts(tmp_pat
     base = ["run", "--scenario", "controller-on", "--pace", "realtime", "--cylinders", "8",
             "--rpm", "6500", "--cycles", "5", "--interface", "socketcan", "--channel",
             "nocan7", "--out", str(tmp_path), "--quiet", "--no-plots"]
-    assert ionspark.main([*base, "--bitrate", "500000", "--data-bitrate", "2000000"]) == 2
+    assert ionspark.cli.main([*base, "--bitrate", "500000", "--data-bitrate", "2000000"]) == 2
     [line] = capsys.readouterr().err.strip().splitlines()
     assert "FD 500k/2M cannot carry 8 cylinders at 6500 rpm in real time" in line
     assert "FD 1M/4M (76 %) with --pressure-cylinders 1" in line
     # on the bus it names, with one pressure buffer, the run goes on to open the interface
-    assert ionspark.main([*base, "--bitrate", "1000000", "--data-bitrate", "4000000",
+    assert ionspark.cli.main([*base, "--bitrate", "1000000", "--data-bitrate", "4000000",
                           "--pressure-cylinders", "1"]) == 2
     [line] = capsys.readouterr().err.strip().splitlines()
     assert "cannot carry" not in line and "nocan7" in line
@@ -182,7 +182,7 @@ def test_pressure_on_one_cylinder_only_takes_frames_off_the_bus_and_changes_no_r
 def test_pressure_feedback_needs_the_pressure_of_every_cylinder(tmp_path, capsys):
     scenario = tmp_path / "pressure.toml"
     scenario.write_text(SCENARIO.replace("[[timeline]]", '[[timeline]]\nfeedback = "pressure"'))
-    assert ionspark.main(["run", "--scenario", str(scenario), "--cylinders", "4",
+    assert ionspark.cli.main(["run", "--scenario", str(scenario), "--cylinders", "4",
                           "--pressure-cylinders", "1,3", "--out", str(tmp_path / "o"),
                           "--quiet", "--no-plots"]) == 2
     [line] = capsys.readouterr().err.strip().splitlines()

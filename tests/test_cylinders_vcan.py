@@ -11,7 +11,7 @@ import can
 import pytest
 from guest_scenario import guest_scenario
 
-import ionspark_launch  # noqa: F401 - first: it imports python-can (see test_loop_vcan)
+import ionspark.lab.buses  # noqa: F401 - first: it imports python-can (see test_loop_vcan)
 from dbc import load_database
 from plant.params import FIRING_ORDERS
 
@@ -19,11 +19,11 @@ pytestmark = pytest.mark.vcan
 
 CYCLES = 8
 def test_eight_cylinders_on_vcan_close_the_loop_on_every_cylinder(vcan_channel, tmp_path):
-    import ionspark
+    import ionspark.cli
 
     path = guest_scenario(tmp_path / "eight.toml", CYCLES, 1)
     out = tmp_path / "out"
-    rc = ionspark.main(["run", "--scenario", str(path), "--cylinders", "8", "--interface",
+    rc = ionspark.cli.main(["run", "--scenario", str(path), "--cylinders", "8", "--interface",
                         "socketcan", "--channel", vcan_channel, "--out", str(out), "--quiet",
                         "--no-plots", "--timeout", "600"])
     summary = json.loads((out / "summary.json").read_text())

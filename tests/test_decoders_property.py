@@ -21,9 +21,9 @@ from dbc.e2e import e2e_crc
 from dbc.plausibility import CycleWindow
 from ecu.config import EcuConfig
 from ecu.node import EcuNode
+from ionspark.recorder import RecorderNode
+from ionspark.testcell import CellState, TestCellNode
 from pc_host.node import HostConfig, HostNode
-from pc_host.recorder import RecorderNode
-from pc_host.testcell import CellState, TestCellNode
 from plant.node import PlantNode, PlantNodeConfig
 
 SETTINGS = settings(max_examples=400, deadline=None, derandomize=True,

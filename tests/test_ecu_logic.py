@@ -73,10 +73,10 @@ def test_a_bad_map_is_refused_when_the_scenario_loads_naming_the_file(tmp_path, 
 def test_calibrated_map_is_mbt_minus_the_margin():
     from dataclasses import replace
 
-    from ecu.calibrate import calibrate_map
+    from ionspark.studies.base_map import base_map_from_mbt
     from plant.engine import EngineConfig, mbt
 
-    m = calibrate_map(rpm=(2000.0, 3000.0), map_kpa=(50.0, 60.0), margin_deg=2.0)
+    m = base_map_from_mbt(rpm=(2000.0, 3000.0), map_kpa=(50.0, 60.0), margin_deg=2.0)
     cfg = EngineConfig.from_preset("saab").with_operating_point(3000.0, 60.0)
     best = mbt(replace(cfg, burn=replace(cfg.burn, ccv=False)))
     assert m.lookup(3000.0, 60.0) == pytest.approx(best.spark_advance_deg - 2.0, abs=0.02)

@@ -12,11 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import ionspark
-from pc_host import cli as host_cli
+import ionspark.cli
 from pc_host import estimate_io as eio
-from pc_host import evaluate as ev
-from pc_host.estimators import STATUSES, available_estimators, get_estimator
+from pc_host.estimators import STATUSES, get_estimator
 from plant.daq import DAQ_THETA_DEG
 
 
@@ -25,7 +23,7 @@ def example(tmp_path_factory) -> Path:
     """180 plant buffers, two cylinders firing in turn, every 20th cycle of a
     cylinder a misfire (spark, no burn)."""
     path = tmp_path_factory.mktemp("buffers") / "buffers.csv"
-    assert ionspark.main(["estimate", "--make-example", str(path), "--cycles", "180",
+    assert ionspark.cli.main(["estimate", "--make-example", str(path), "--cycles", "180",
                           "--seed", "3", "--cylinders", "2", "--misfire-every", "20"]) == 0
     return path
 
@@ -41,7 +39,7 @@ def test_theta_grid_is_the_daq_grid():
 
 def test_round_trip(example, tmp_path, capsys):
     out = tmp_path / "est.csv"
-    assert ionspark.main(["estimate", "--input", str(example), "--output", str(out)]) == 0
+    assert ionspark.cli.main(["estimate", "--input", str(example), "--output", str(out)]) == 0
     summary = capsys.readouterr().err.strip().splitlines()
     assert len(summary) == 1 and str(out) in summary[0]
     src, got = read_csv(example), read_csv(out)
@@ -105,14 +103,14 @@ def test_any_unit_proportional_to_the_current(example):
 
 
 def test_json_and_stdout(example, capsys):
-    assert ionspark.main(["estimate", "--input", str(example), "--method", "kullback-raw",
+    assert ionspark.cli.main(["estimate", "--input", str(example), "--method", "kullback-raw",
                           "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["method"] == "kullback-raw" and out["rows"] == 180
     assert len(out["estimates"]) == 180 and sum(out["status_counts"].values()) == 180
     assert out["figures"]["in_range"]["cycles"] <= 180
     assert {"bias_deg", "rms_deg", "rms10_deg", "corr"} <= out["figures"]["all"].keys()
-    assert ionspark.main(["estimate", "--input", str(example)]) == 0
+    assert ionspark.cli.main(["estimate", "--input", str(example)]) == 0
     cap = capsys.readouterr()
     rows = list(csv.DictReader(cap.out.splitlines()))
     assert len(rows) == 180 and "kullback: 180 rows" in cap.err
@@ -123,7 +121,7 @@ def test_optional_columns_are_optional(tmp_path, example, capsys):
     minimal = tmp_path / "min.csv"
     eio.write_buffers(minimal, replace(b, cylinder=None, ppp_true_deg=None, map_kpa=None))
     out = tmp_path / "est.csv"
-    assert ionspark.main(["estimate", "--input", str(minimal), "--output", str(out)]) == 0
+    assert ionspark.cli.main(["estimate", "--input", str(minimal), "--output", str(out)]) == 0
     rows = read_csv(out)
     assert list(rows[0]) == ["cycle", "ppp_est_deg", "status", "fit"] and len(rows) == 180
 
@@ -186,7 +184,7 @@ def test_malformed_file_is_one_line_exit_2(case, example, tmp_path, capsys):
     bad.write_text("\n".join(edit(_lines(example)[:12])) + "\n")
     out = tmp_path / "est.csv"
     out.write_text("previous results\n")
-    assert ionspark.main(["estimate", "--input", str(bad), "--output", str(out)]) == 2
+    assert ionspark.cli.main(["estimate", "--input", str(bad), "--output", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("ionspark estimate: error: ")
     for needle in needles:
@@ -204,7 +202,7 @@ def test_a_failed_write_leaves_no_half_file(example, tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(eio, "write_estimates", half_then_fail)
-    assert ionspark.main(["estimate", "--input", str(example), "--output", str(out)]) == 2
+    assert ionspark.cli.main(["estimate", "--input", str(example), "--output", str(out)]) == 2
     assert out.read_text() == "previous results\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["est.csv"]
 
@@ -213,7 +211,7 @@ def test_a_failed_write_leaves_no_file_at_all(example, tmp_path, monkeypatch):
     out = tmp_path / "new.csv"
     monkeypatch.setattr(eio, "write_estimates", lambda f, rows: 1 / 0)
     with pytest.raises(ZeroDivisionError):
-        ionspark.main(["estimate", "--input", str(example), "--output", str(out)])
+        ionspark.cli.main(["estimate", "--input", str(example), "--output", str(out)])
     assert list(tmp_path.iterdir()) == []
 
 
@@ -228,7 +226,7 @@ def test_a_failed_write_leaves_no_file_at_all(example, tmp_path, monkeypatch):
 def test_usage_errors(argv, needle, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     try:
-        code = ionspark.main(["estimate", *argv])
+        code = ionspark.cli.main(["estimate", *argv])
     except SystemExit as exc:
         code = exc.code
     err = capsys.readouterr().err
@@ -240,28 +238,10 @@ def test_cli_through_a_subprocess(example, tmp_path):
     """The installed entry point's contract: exit 2, one line on stderr."""
     bad = tmp_path / "bad.csv"
     bad.write_text("\n".join(_edit(_lines(example)[:3], 3, "i5", "x")) + "\n")
-    r = subprocess.run([sys.executable, "ionspark.py", "estimate", "--input", str(bad)],
-                       capture_output=True, text=True, cwd=Path(ionspark.__file__).parent,
-                       check=False)
+    r = subprocess.run([sys.executable, "-m", "ionspark", "estimate", "--input", str(bad)],
+                       capture_output=True, text=True, check=False)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip().count("\n") == 0 and "row 2 (line 3), column 'i5'" in r.stderr
-
-
-def test_help_texts_match_the_study():
-    assert ", ".join(available_estimators()) == host_cli.METHODS
-    assert " ".join(f"{r:g}/{m:g}" for r, m in ev.OPERATING_POINTS) == host_cli.DEFAULT_POINTS
-    assert " ".join(f"{s:g}" for s in ev.SPARK_ADVANCES) == host_cli.DEFAULT_SPARK
-
-
-def test_registering_the_commands_imports_no_estimator():
-    """Every ionspark command builds the whole parser: registering these two
-    must not load the estimators (numba, scipy.optimize)."""
-    code = ("import argparse, sys; from pc_host import cli;"
-            "cli.register(argparse.ArgumentParser().add_subparsers());"
-            "sys.exit('pc_host.estimators' in sys.modules or 'scipy.optimize' in sys.modules)")
-    r = subprocess.run([sys.executable, "-c", code], cwd=Path(ionspark.__file__).parent,
-                       check=False)
-    assert r.returncode == 0
 
 
 def test_unknown_truth_is_carried_and_not_counted(example, tmp_path, capsys):
@@ -270,7 +250,7 @@ def test_unknown_truth_is_carried_and_not_counted(example, tmp_path, capsys):
         lines = _edit(lines, line, "ppp_true_deg", "" if line % 2 else "NaN")
     part = tmp_path / "part.csv"
     part.write_text("\n".join(lines) + "\n")
-    assert ionspark.main(["estimate", "--input", str(part), "--json"]) == 0
+    assert ionspark.cli.main(["estimate", "--input", str(part), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["estimates"][0]["ppp_true_deg"] is None
     assert out["figures"]["all"]["cycles"] == 180 - 58
@@ -283,18 +263,18 @@ def test_odd_text_is_one_line_too(example, tmp_path, capsys):
     lines = _lines(example)[:6]
     odd = tmp_path / "odd.csv"
     odd.write_text("\n".join([lines[0] + ",i\u00b2"] + [x + ",7" for x in lines[1:]]) + "\n")
-    assert ionspark.main(["estimate", "--input", str(odd), "--json"]) == 0
+    assert ionspark.cli.main(["estimate", "--input", str(odd), "--json"]) == 0
     capsys.readouterr()
     raw = tmp_path / "latin1.csv"
     raw.write_bytes(("\n".join(lines[:3]) + "\n").encode() + b"1,\xff\xfe\n")
-    assert ionspark.main(["estimate", "--input", str(raw), "--json"]) == 2
+    assert ionspark.cli.main(["estimate", "--input", str(raw), "--json"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "line 4" in err and "UTF-8" in err, err
 
 
 def test_an_output_in_a_missing_directory_is_named_as_asked(example, tmp_path, capsys):
     target = tmp_path / "nodir" / "est.csv"
-    assert ionspark.main(["estimate", "--input", str(example), "--output", str(target)]) == 2
+    assert ionspark.cli.main(["estimate", "--input", str(example), "--output", str(target)]) == 2
     err = capsys.readouterr().err
     assert str(target) in err and "partial" not in err, err
 
@@ -309,7 +289,7 @@ def test_the_output_may_not_be_the_input_and_example_options_need_make_example(
              "--cycles, --seed: only with --make-example"),
             (["--make-example", str(tmp_path / "x.csv"), "--cycles", "100000000000"],
              "--cycles must be within 1..1000000")):
-        assert ionspark.main(["estimate", *argv]) == 2
+        assert ionspark.cli.main(["estimate", *argv]) == 2
         [line] = capsys.readouterr().err.strip().splitlines()
         assert needle in line
     assert copy.read_bytes() == example.read_bytes()  # the input is untouched

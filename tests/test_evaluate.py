@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pytest
 
-import ionspark
-from pc_host import evaluate as ev
+import ionspark.cli
+from ionspark.studies import estimator_accuracy as ev
+from ionspark.studies.settings import OPERATING_POINTS, SPARK_ADVANCES
 from pc_host.estimate_io import Buffers
 from pc_host.estimators import Estimate
 
@@ -112,7 +113,7 @@ def test_moving_average():
 @pytest.fixture(scope="module")
 def plant_grid() -> Buffers:
     """The default grid (three speeds and loads, SA 35..4 deg) with 40 cycles per point."""
-    return ev.simulate_buffers(ev.OPERATING_POINTS, ev.SPARK_ADVANCES, 40, seed=7)
+    return ev.simulate_buffers(OPERATING_POINTS, SPARK_ADVANCES, 40, seed=7)
 
 
 def test_kullback_meets_the_goals(plant_grid):
@@ -136,7 +137,7 @@ def test_kullback_meets_the_goals(plant_grid):
 
 
 def test_plant_buffers_carry_the_grid(plant_grid):
-    n = len(ev.OPERATING_POINTS) * len(ev.SPARK_ADVANCES) * 40
+    n = len(OPERATING_POINTS) * len(SPARK_ADVANCES) * 40
     assert len(plant_grid) == n and plant_grid.ion.shape == (n, 128)
     assert np.unique(plant_grid.blocks()).size == n // 40
     assert set(plant_grid.rpm.tolist()) == {1500.0, 2300.0, 3000.0}
@@ -147,7 +148,7 @@ def test_cli_small_run(tmp_path, capsys):
     argv = ["evaluate-estimator", "--methods", "kullback", "lsq2", "--every", "lsq2=4",
             "--cycles-per-point", "8", "--operating-points", "2300/50",
             "--spark-advances", "30", "15", "--plot", str(tmp_path), "--json"]
-    assert ionspark.main(argv) == 0
+    assert ionspark.cli.main(argv) == 0
     cap = capsys.readouterr()
     out = json.loads(cap.out)
     assert set(out) >= {"methods", "grid", "plots"} and set(out["methods"]) == {"kullback",
@@ -163,7 +164,7 @@ def test_cli_small_run(tmp_path, capsys):
                      "estimator_scatter.png"]
     assert all((tmp_path / n).stat().st_size > 10_000 for n in names)
     assert "kullback: 16 estimates" in cap.err  # progress on stderr
-    assert ionspark.main(argv[:-3] + ["--quiet"]) == 0
+    assert ionspark.cli.main(argv[:-3] + ["--quiet"]) == 0
     cap = capsys.readouterr()
     assert cap.err == "" and "every 4th cycle" in cap.out and "lsq2" in cap.out
 
@@ -179,7 +180,7 @@ def test_cli_small_run(tmp_path, capsys):
 ])
 def test_cli_usage_errors(extra, needle, capsys):
     try:
-        code = ionspark.main(["evaluate-estimator", "--quiet", *extra])
+        code = ionspark.cli.main(["evaluate-estimator", "--quiet", *extra])
     except SystemExit as exc:
         code = exc.code
     err = capsys.readouterr().err

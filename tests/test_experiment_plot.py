@@ -5,7 +5,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from pc_host.plots import experiment_figure, plot_experiment, unusable_stretches
+from ionspark.results.plots import experiment_figure, plot_experiment, unusable_stretches
 
 HELD = "no usable estimate: correction held"
 FED = "no usable ion estimate: pressure fed back"

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 from guest_scenario import guest_scenario
 
-import ionspark_launch  # noqa: F401 - first: python-can without asammdf (see _import_can)
+import ionspark.lab.buses  # noqa: F401 - first: python-can without asammdf (see _import_can)
 from dbc import load_contract
 from dbc.fuzz import FrameFuzzer, FuzzLog, run_fuzzer
 
@@ -76,7 +76,7 @@ def run(out: Path, scenario_path: str, channel: str | None, classic: bool,
     node was listening."""
     import can
 
-    import ionspark
+    import ionspark.cli
 
     argv = ["run", "--scenario", scenario_path, "--quiet", "--no-plots", "--out", str(out),
             "--timeout", str(RUN_TIMEOUT_S)]
@@ -93,7 +93,7 @@ def run(out: Path, scenario_path: str, channel: str | None, classic: bool,
         thread.start()
     t0 = time.monotonic()
     try:
-        rc = ionspark.main(argv)
+        rc = ionspark.cli.main(argv)
     finally:
         if thread is not None:
             stop.set()

@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import ionspark
+import ionspark.cli
 from plant.engine import EngineConfig
 from plant.heat_release import (
     SensorModel,
@@ -104,12 +104,12 @@ def test_undo_leakage_inverts_the_plant_amplifier():
 # --- the command line ------------------------------------------------------------------
 
 def run_json(capsys, *argv):
-    assert ionspark.main([*argv, "--json"]) == 0
+    assert ionspark.cli.main([*argv, "--json"]) == 0
     return json.loads(capsys.readouterr().out)
 
 
 def one_line_error(capsys, *argv) -> str:
-    assert ionspark.main(list(argv)) == 2
+    assert ionspark.cli.main(list(argv)) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "error" in err and "Traceback" not in err
     return err
@@ -203,7 +203,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 
 def test_daq_buffer_csv_is_too_short_with_the_right_channel(tmp_path, capsys):
     trace = tmp_path / "c.csv"
-    assert ionspark.main(["cycle", "--sa", "22", "--csv", str(trace)]) == 0
+    assert ionspark.cli.main(["cycle", "--sa", "22", "--csv", str(trace)]) == 0
     capsys.readouterr()
     err = one_line_error(capsys, "heat-release", "--input", str(tmp_path / "c_daq.csv"),
                          "--pressure-channel", "pressure_measured_pa")

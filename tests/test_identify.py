@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import ionspark
+import ionspark.cli
 from plant import identify as idm
 from plant.engine import EngineConfig
 from plant.heat_release import measured_plant_trace
@@ -175,22 +175,22 @@ def write_csv(path, traces):
 def test_cli_identify_json_contract(tmp_path, capsys, nominal):
     cfg, ms = nominal
     path = write_csv(tmp_path / "m.csv", [m.trace for m in ms[:2]])
-    assert ionspark.main(["identify", "--input", path, "--json"]) == 0
+    assert ionspark.cli.main(["identify", "--input", path, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out.keys() >= {"estimates", "loss", "rcond", "weakest_eigenvector"}
     assert set(out["estimates"]) == set(idm.IDENTIFIABLE)
     assert abs(out["estimates"]["theta0_deg"] - TRUE_THETA0) < TOL_STATIC["theta0_deg"]
     assert out["cycles"] == 2 and len(out["per_cycle"]) == 2
-    assert ionspark.main(["identify", "--input", path, "--cycles", "0", "--free",
+    assert ionspark.cli.main(["identify", "--input", path, "--cycles", "0", "--free",
                           "gamma300,theta0_deg,p0_pa,pivc_pa,gain", "--json"]) == 0
     amb = json.loads(capsys.readouterr().out)
     assert amb["rcond"] < 1e-3 * out["rcond"]
-    assert ionspark.main(["identify", "--input", path, "--cycles", "0", "--systematic",
+    assert ionspark.cli.main(["identify", "--input", path, "--cycles", "0", "--systematic",
                           "--free", "gamma300,theta0_deg,p0_pa,pivc_pa,gain", "--json"]) == 0
     sysout = json.loads(capsys.readouterr().out)
     assert [s["removed"] for s in sysout["steps"]][0] == "gain"
     assert len(sysout["steps"]) == 5
-    assert ionspark.main(["identify", "--input", path, "--cycles", "0", "--systematic",
+    assert ionspark.cli.main(["identify", "--input", path, "--cycles", "0", "--systematic",
                           "--free", "gamma300,theta0_deg"]) == 0
     text = capsys.readouterr().out
     assert "rcond" in text and "theta0_deg" in text
@@ -206,6 +206,6 @@ def test_cli_identify_json_contract(tmp_path, capsys, nominal):
 ])
 def test_cli_identify_errors_are_one_line(tmp_path, capsys, nominal, extra, needle):
     path = write_csv(tmp_path / "m.csv", [nominal[1][0].trace])
-    assert ionspark.main(["identify", "--input", path, *extra]) == 2
+    assert ionspark.cli.main(["identify", "--input", path, *extra]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and needle in err

@@ -13,7 +13,7 @@ import pytest
 from dbc import Checker, Encoder, extend_from_cycle, extend_next_cycle
 from ecu.config import EcuConfig
 from ecu.node import EcuNode
-from pc_host.testcell import CellState, Step, TestCellNode
+from ionspark.testcell import CellState, Step, TestCellNode
 from plant.node import PlantNode, PlantNodeConfig
 
 ENC = Encoder()
@@ -265,7 +265,7 @@ def test_a_repeat_is_dated_no_earlier_than_the_engine_cycle_the_test_cell_saw():
 def test_the_recorder_logs_changes_not_repeats():
     """Repeats (dated to the test cell's latest cycle) add nothing to the reference
     log; every change does, a change back to an earlier state included."""
-    from pc_host.recorder import RecorderNode
+    from ionspark.recorder import RecorderNode
 
     rec = RecorderNode(None)
     command = {"ClosedLoopEnable": 1, "FeedbackSource": "ion", "PppReference": 16.0,

@@ -10,14 +10,14 @@ import json
 import numpy as np
 import pytest
 
-import ionspark
+import ionspark.cli
 
 pytestmark = pytest.mark.slow
 
 
 def run(tmp_path, *argv):
     out = tmp_path / "out"
-    assert ionspark.main(["run", *argv, "--out", str(out), "--quiet", "--no-plots"]) == 0
+    assert ionspark.cli.main(["run", *argv, "--out", str(out), "--quiet", "--no-plots"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     with open(out / "cycles.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -157,19 +157,19 @@ def test_lockstep_threads_run_pinned_to_one_cpu_and_the_launcher_gets_its_cpus_b
     import os
     import threading
 
-    import ionspark_launch
+    import ionspark.lab.buses
 
     if not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2:
         pytest.skip("needs Linux and at least two CPUs")
     before = os.sched_getaffinity(0)
     seen = []
-    with ionspark_launch.one_cpu() as cpu:
+    with ionspark.lab.gateway.one_cpu() as cpu:
         t = threading.Thread(target=lambda: seen.append(os.sched_getaffinity(0)))
         t.start()
         t.join()
     assert cpu in before and seen == [{cpu}]
     assert os.sched_getaffinity(0) == before
-    with ionspark_launch.one_cpu(enabled=False) as cpu:
+    with ionspark.lab.gateway.one_cpu(enabled=False) as cpu:
         assert cpu is None and os.sched_getaffinity(0) == before
 
 

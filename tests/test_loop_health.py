@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pc_host.analysis import loop_health, read_cycles
+from ionspark.results.analysis import loop_health, read_cycles
 from pc_host.estimators import KullbackRaw
 
 
@@ -143,10 +143,10 @@ def test_rows_out_of_cycle_order_and_missing_statuses():
 
 
 def test_loop_health_of_a_real_run(tmp_path):
-    import ionspark
+    import ionspark.cli
 
     out = tmp_path / "out"
-    assert ionspark.main(["run", "--scenario", "controller-on", "--cycles", "160", "--out",
+    assert ionspark.cli.main(["run", "--scenario", "controller-on", "--cycles", "160", "--out",
                           str(out), "--quiet", "--no-plots"]) == 0
     h = loop_health(read_cycles(out / "cycles.csv"))["cylinder_1"]
     assert h["closed_loop_effective"] is True and h["spark_moved"] is True
@@ -157,19 +157,19 @@ def test_loop_health_of_a_real_run(tmp_path):
 
 
 # ------------------------------------------------------------ a run says so
-SCENARIO = (Path(__file__).parents[1] / "pc_host" / "scenarios" / "controller-on.toml"
+SCENARIO = (Path(__file__).parents[1] / "ionspark" / "scenarios" / "controller-on.toml"
             ).read_text()
 
 
 def run_cli(tmp_path, capsys, extra_toml="", *argv):
     """``ionspark run --json`` of the controller-on scenario plus ``extra_toml``:
     (exit code, the JSON on stdout, the stderr lines, cycles.csv's columns)."""
-    import ionspark
+    import ionspark.cli
 
     scenario = tmp_path / "sc.toml"
     scenario.write_text(SCENARIO + extra_toml)
     out = tmp_path / "out"
-    code = ionspark.main(["run", "--scenario", str(scenario), "--out", str(out), "--quiet",
+    code = ionspark.cli.main(["run", "--scenario", str(scenario), "--out", str(out), "--quiet",
                           "--no-plots", "--json", *argv])
     captured = capsys.readouterr()
     return (code, json.loads(captured.out), captured.err.splitlines(),

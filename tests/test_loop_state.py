@@ -2,7 +2,7 @@
 
 import pytest
 
-from pc_host.loop_report import fell_back, not_closed, overall_effective, warnings
+from ionspark.results.loop_report import fell_back, not_closed, overall_effective, warnings
 from pc_host.loop_state import LoopStates
 
 

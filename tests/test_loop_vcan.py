@@ -29,7 +29,10 @@ from pathlib import Path
 import pytest
 from guest_scenario import guest_scenario
 
-import ionspark_launch  # first: it imports python-can without asammdf (see _import_can)
+import ionspark.lab.buses  # first: it imports python-can without asammdf (see _import_can)
+import ionspark.lab.nodes
+import ionspark.lab.spawn
+import ionspark.lab.supervise
 
 pytestmark = pytest.mark.vcan
 
@@ -45,10 +48,10 @@ def scenario(tmp_path: Path, cycles: int, switch: int = 4) -> str:
 
 def run_loop(out: Path, *argv: str) -> tuple[int, dict | None]:
     """`ionspark run ... --out OUT` in this process: exit status and summary.json."""
-    import ionspark
+    import ionspark.cli
 
     t0 = time.monotonic()
-    rc = ionspark.main(["run", *argv, "--out", str(out), "--timeout", str(RUN_TIMEOUT_S)])
+    rc = ionspark.cli.main(["run", *argv, "--out", str(out), "--timeout", str(RUN_TIMEOUT_S)])
     path = out / "summary.json"
     summary = json.loads(path.read_text()) if path.exists() else None
     print(f"ionspark run {' '.join(argv)}: exit {rc} after {time.monotonic() - t0:.1f} s")
@@ -81,9 +84,9 @@ def has_net_admin() -> bool:
 
 def granted_rcvbuf() -> int:
     """The receive buffer the kernel grants a node here: all of
-    ionspark_launch.receive_buffer_size() with CAP_NET_ADMIN (root), else what
+    ionspark.lab.buses.receive_buffer_size() with CAP_NET_ADMIN (root), else what
     net.core.rmem_max allows."""
-    wanted = ionspark_launch.receive_buffer_size()
+    wanted = ionspark.lab.buses.receive_buffer_size()
     if has_net_admin():
         return wanted
     rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
@@ -95,7 +98,7 @@ def node_logs(out: Path) -> dict[str, str]:
     """What the nodes wrote to stderr (the tail of each), less the line each writes
     where the kernel grants a smaller receive buffer than asked for (not root, and
     net.core.rmem_max too small: natively, as a normal user)."""
-    short = granted_rcvbuf() < ionspark_launch.receive_buffer_size()
+    short = granted_rcvbuf() < ionspark.lab.buses.receive_buffer_size()
     logs = {}
     for p in out.glob("*.stderr"):
         lines = [line for line in p.read_text().splitlines()
@@ -165,15 +168,15 @@ def when_running(out: Path, cycles: int, action, timeout: float = RUN_TIMEOUT_S)
 
 def node_processes(monkeypatch) -> dict:
     """The node processes of the next run in this process, by role, as they start
-    (ionspark_launch.start_node wrapped), for a test that signals one of them."""
+    (ionspark.lab.spawn.start_node wrapped), for a test that signals one of them."""
     procs = {}
-    real_start = ionspark_launch.start_node
+    real_start = ionspark.lab.spawn.start_node
 
     def start_node(role, *args):
         procs[role] = real_start(role, *args)
         return procs[role]
 
-    monkeypatch.setattr(ionspark_launch, "start_node", start_node)
+    monkeypatch.setattr(ionspark.lab.supervise, "start_node", start_node)
     return procs
 
 
@@ -182,7 +185,7 @@ def socketcan_bus(channel: str, fd: bool = True):
     from dbc.socketcan_rx import SocketcanRxBus
 
     return SocketcanRxBus(channel, fd=fd,
-                          receive_buffer_bytes=ionspark_launch.receive_buffer_size())
+                          receive_buffer_bytes=ionspark.lab.buses.receive_buffer_size())
 
 
 def cantools_cmd() -> list[str]:
@@ -217,7 +220,7 @@ def test_closed_loop_as_processes_on_socketcan(vcan_channel, tmp_path):
                            "--interface", "socketcan", "--channel", vcan_channel)
     rows = assert_complete(rc, summary, out, cycles)
     assert summary["bus"] == {"interface": "socketcan", "channel": vcan_channel, "fd": True,
-                              "spawn": ionspark_launch.default_spawn()}
+                              "spawn": ionspark.lab.spawn.default_spawn()}
     # Same results as the virtual run: the table, the traffic, the merged summary, the figure.
     for name in ("cycles.csv", "can.log", "summary.json", "experiment.png"):
         assert (out / name).stat().st_size > 0, name
@@ -262,7 +265,7 @@ class Wire:
         self._log = open(self.log_path, "w")  # noqa: SIM115 - closed in stop()
         # the nodes' receive buffer (-r, which the kernel doubles): cantools decodes
         # slowly, and a candump blocked on its pipe must not lose frames in the kernel
-        rcvbuf = ["-r", str(ionspark_launch.receive_buffer_size() // 2)]
+        rcvbuf = ["-r", str(ionspark.lab.buses.receive_buffer_size() // 2)]
         self.dump_log = subprocess.Popen(["candump", *rcvbuf, "-L", channel], stdout=self._log,
                                          stderr=subprocess.DEVNULL)
         self.dump = subprocess.Popen(["candump", *rcvbuf, channel], stdout=subprocess.PIPE,
@@ -553,17 +556,24 @@ def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
 
     from dbc.socketcan_rx import SKB_TRUESIZE, SO_RCVBUFFORCE
 
-    real_open = ionspark_launch.open_bus
+    real_open = ionspark.lab.buses.open_bus
+    real_run_node = ionspark.lab.nodes.run_node
     procs = node_processes(monkeypatch)
     out = tmp_path / "out"
     thawed = tmp_path / "thawed"
+
+    role_here: dict = {}  # the node this (forked) process runs
+
+    def run_node(role, opts):
+        role_here["role"] = role
+        return real_run_node(role, opts)
 
     def open_bus(args, cfg=None):
         """In the forked recorder: a queue of 8 frames until the test says it is thawed
         (then the usual size again, or it may lose the plant's last heartbeat too and
         wait for the launcher's SIGTERM)."""
         bus = real_open(args, cfg)
-        if getattr(args, "command", None) != "record":
+        if role_here.get("role") != "recorder":
             return bus
         usual = bus.rcvbuf_bytes
         bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 * SKB_TRUESIZE // 2)
@@ -589,7 +599,8 @@ def test_a_recorder_that_falls_behind_counts_the_frames_the_kernel_dropped(
             os.kill(procs["recorder"].pid, signal.SIGCONT)
             thawed.touch()
 
-    monkeypatch.setattr(ionspark_launch, "open_bus", open_bus)
+    monkeypatch.setattr(ionspark.lab.nodes, "open_bus", open_bus)
+    monkeypatch.setattr(ionspark.lab.nodes, "run_node", run_node)
     cycles = 10
     freezer = when_running(out, 3, freeze)
     rc, summary = run_loop(out, "--scenario", scenario(tmp_path, cycles), "--interface",
@@ -654,11 +665,11 @@ def test_an_interface_that_cannot_carry_the_run_is_one_line_and_exit_2(
         vcan_channel, tmp_path, capfd, monkeypatch):
     """No such interface, python-can's configuration naming none, an interface that is
     down or whose MTU cannot carry CAN FD: one line on stderr, exit 2, no node started."""
-    import ionspark
+    import ionspark.cli
 
     def error_of(*argv: str) -> str:
         capfd.readouterr()
-        rc = ionspark.main(["run", "--cycles", "3", "--quiet", "--out", str(tmp_path / "o"),
+        rc = ionspark.cli.main(["run", "--cycles", "3", "--quiet", "--out", str(tmp_path / "o"),
                             *argv])
         err = capfd.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1, err

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 
-import ionspark_launch  # noqa: F401 - first: python-can without asammdf (see _import_can)
+import ionspark.lab.buses  # noqa: F401 - first: python-can without asammdf (see _import_can)
 
 # every test here judges real-time timing: skipped, saying why, on a guest too slow
 pytestmark = [pytest.mark.vcan, pytest.mark.usefixtures("real_time_guest")]
@@ -74,13 +74,13 @@ def run(channel: str, tmp_path: Path, what: str, cycles: int, *argv: str,
         timeline: str = "") -> tuple[int, dict, float]:
     """`ionspark run` in real time on vcan0 into tmp_path/out: its exit status,
     summary.json and wall time."""
-    import ionspark
+    import ionspark.cli
 
     out = tmp_path / "out"
     scenario_file = scenario(tmp_path, what, cycles, timeline)
     timeout = 120.0 + 3.0 * cycles * CYCLE_S  # start-up in the guest, then the crank time
     t0 = time.monotonic()
-    rc = ionspark.main(["run", "--scenario", scenario_file, "--interface", "socketcan",
+    rc = ionspark.cli.main(["run", "--scenario", scenario_file, "--interface", "socketcan",
                         "--channel", channel, "--out", str(out), "--timeout", str(timeout),
                         "--quiet", "--no-plots", *argv])
     wall = time.monotonic() - t0

@@ -7,9 +7,9 @@ from can import Message
 from dbc import Checker, Encoder, segment_buffer
 from ecu.config import EcuConfig
 from ecu.node import EcuNode
+from ionspark.recorder import RecorderNode
+from ionspark.testcell import CellState, TestCellNode
 from pc_host.node import HostConfig, HostNode
-from pc_host.recorder import RecorderNode
-from pc_host.testcell import CellState, TestCellNode
 from plant.node import PlantNode, PlantNodeConfig
 
 ENC = Encoder()

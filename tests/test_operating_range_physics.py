@@ -15,9 +15,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from ionspark.studies.estimator_accuracy import simulate_buffers
 from pc_host.estimate_io import THETA_DEG
 from pc_host.estimators import get_estimator
-from pc_host.evaluate import simulate_buffers
 from pc_host.window import ignition_window_end_deg
 from plant.combustion import mean_burn_angles, operating_point_factor
 from plant.engine import EngineConfig, mbt

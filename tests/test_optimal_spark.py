@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-import ionspark
+import ionspark.cli
+from ionspark.cli import study_descriptors as cli
+from ionspark.studies import optimal_spark as study
 from plant import optimal_spark as osa
-from plant import optimal_spark_cli as cli
-from plant import optimal_spark_study as study
 from plant.combustion import draw_burn_angles
 from plant.engine import run_cycle
 
@@ -143,9 +143,9 @@ TINY = ["study", "descriptors", "--json", "--quiet", "--points", "3", "--ccv-ord
 
 
 def test_cli_json_shape_same_for_one_and_two_jobs(capsys, tmp_path):
-    assert ionspark.main([*TINY, "--jobs", "1"]) == 0
+    assert ionspark.cli.main([*TINY, "--jobs", "1"]) == 0
     one = capsys.readouterr().out
-    assert ionspark.main([*TINY, "--jobs", "2", "--plot", str(tmp_path)]) == 0
+    assert ionspark.cli.main([*TINY, "--jobs", "2", "--plot", str(tmp_path)]) == 0
     two = capsys.readouterr().out
     assert one == two  # deterministic, assembled in task order
     res = json.loads(one)
@@ -167,7 +167,7 @@ def test_cli_json_shape_same_for_one_and_two_jobs(capsys, tmp_path):
                                  ["--ccv-order", "2"], ["--points", "100000"]])
 def test_cli_refuses_bad_options_in_one_line(bad, capsys):
     try:
-        code = ionspark.main(["study", "descriptors", "--quiet", *bad])
+        code = ionspark.cli.main(["study", "descriptors", "--quiet", *bad])
     except SystemExit as exc:
         code = exc.code
     assert code == 2
@@ -178,10 +178,10 @@ def test_cli_refuses_bad_options_in_one_line(bad, capsys):
 def test_plot_must_be_a_directory(tmp_path, capsys):
     f = tmp_path / "file"
     f.write_text("x")
-    assert ionspark.main(["study", "descriptors", "--quiet", "--plot", str(f)]) == 2
+    assert ionspark.cli.main(["study", "descriptors", "--quiet", "--plot", str(f)]) == 2
     assert "not a directory" in capsys.readouterr().err
 
 
 def test_study_efficiency_is_still_there(capsys):
-    assert ionspark.main(["study", "efficiency", "--controller", "nope"]) == 2
+    assert ionspark.cli.main(["study", "efficiency", "--controller", "nope"]) == 2
     assert "unknown controller" in capsys.readouterr().err

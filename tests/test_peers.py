@@ -6,9 +6,9 @@ from dbc import Checker, Encoder, load_contract
 from dbc.peers import DEAD_PERIODS, PeerWatch, dead_after_s, heartbeat_period_s
 from ecu.config import EcuConfig
 from ecu.node import EcuNode
+from ionspark.recorder import RecorderNode
+from ionspark.testcell import CellState, TestCellNode
 from pc_host.node import HostConfig, HostNode
-from pc_host.recorder import RecorderNode
-from pc_host.testcell import CellState, TestCellNode
 from plant.node import PlantNode, PlantNodeConfig
 
 ENC = Encoder()

@@ -8,11 +8,12 @@ from dataclasses import replace
 
 import pytest
 
-import ionspark
-from pc_host import range_cli, range_study
-from pc_host.range_feasibility import PointPhysics, feasibility, point_physics, ruled_out
-from pc_host.range_goals import GOAL_NAMES, OK_SHARE_MIN, meets_goals
-from pc_host.range_point import PointTask, run_point_or_report, verdict
+import ionspark.cli
+from ionspark.cli import study_range as range_cli
+from ionspark.studies import range_study
+from ionspark.studies.range_feasibility import PointPhysics, feasibility, ruled_out
+from ionspark.studies.range_goals import GOAL_NAMES, OK_SHARE_MIN, meets_goals
+from ionspark.studies.range_point import PointTask, run_point_or_report, verdict
 
 ROW_FIELDS = ("rpm", "map_kpa", "ok_share", "false_misfire_share", "ppp_error_deg",
               "sa_sd_deg", "settle_cycles", "ppp_ref_deg", "reference", "meets_goals",
@@ -23,7 +24,7 @@ def test_small_grid_end_to_end(tmp_path, capsys):
     """Two points run as real closed-loop experiments on two processes: stdout is
     the JSON alone, the progress is on stderr, every row has every field, the
     reference is the point's MBT PPP, and the heat map is written."""
-    code = ionspark.main(["study", "range", "--rpm", "1500,4500", "--map", "55",
+    code = ionspark.cli.main(["study", "range", "--rpm", "1500,4500", "--map", "55",
                           "--cycles", "45", "--loop-on", "15", "--jobs", "2", "--json",
                           "--plot", str(tmp_path / "figs"), "--out", str(tmp_path / "runs")])
     out, err = capsys.readouterr()
@@ -64,7 +65,7 @@ def test_small_grid_end_to_end(tmp_path, capsys):
 ])
 def test_bad_input_is_one_line(argv, message, capsys):
     try:
-        code = ionspark.main(["study", "range", "--quiet", *argv])
+        code = ionspark.cli.main(["study", "range", "--quiet", *argv])
     except SystemExit as exc:  # argparse's own refusal
         code = exc.code
     err = capsys.readouterr().err
@@ -98,36 +99,6 @@ def test_a_point_that_cannot_run_is_named_not_dropped(tmp_path, capsys):
 def test_jobs_below_one_refused_by_the_library():
     with pytest.raises(range_study.RangeStudyError, match="jobs"):
         range_study.range_study(range_study.RangeConfig(rpm=(1500.0,), map_kpa=(55.0,)), 0)
-
-
-def test_cli_defaults_are_the_study_defaults():
-    for name in ("RPM_GRID", "MAP_GRID_KPA", "DEFAULT_CYCLES", "DEFAULT_LOOP_ON_CYCLE",
-                 "DEFAULT_WINDOW",
-                 "DEFAULT_BASE_OFFSET_DEG"):
-        assert getattr(range_cli, name) == getattr(range_study, name), name
-    assert range_study.DEFAULT_CYCLES >= 300
-
-
-# ------------------------------------------------------------------ feasibility
-def test_window_and_post_flame_follow_the_physics():
-    """The window end is eq. 1 at the MBT spark (plus the host's margin), the
-    post-flame hump rises to its peak near the MBT PPP, its weak share is the
-    ion model's at the MBT cycle's peak pressure, and the ringing rule fires
-    exactly when the window ends less than two samples before the hump's peak."""
-    from pc_host.window import DEFAULT_EXTRA_DEG, ignition_window_end_deg
-    from plant.ion import postflame_weak_probability
-
-    slow, fast = (point_physics(rpm, 80.0, -6.0) for rpm in (1500.0, 6500.0))
-    for p in (slow, fast):
-        assert p.window_end_deg == pytest.approx(
-            ignition_window_end_deg(p.mbt_sa_deg, p.rpm) + DEFAULT_EXTRA_DEG)
-        assert p.postflame_top_rise_deg < p.postflame_peak_deg
-        assert abs(p.postflame_peak_deg - p.mbt_ppp_deg) < 3.0
-        assert p.postflame_weak_probability == pytest.approx(
-            postflame_weak_probability(p.pmax_bar * 1e5))
-    for p in (slow, fast):
-        rules = {r["rule"] for r in feasibility(p)["reasons"]}
-        assert ("ringing" in rules) == (p.window_end_deg > p.postflame_peak_deg - 2.0)
 
 
 def _physics(**changes) -> PointPhysics:

@@ -1,12 +1,12 @@
-"""A run's recordings put together (pc_host.recording, the launcher's accounting)."""
+"""A run's recordings put together (ionspark.recording, the launcher's accounting)."""
 
 import csv
 
 import numpy as np
 
 from dbc import Encoder, segment_buffer
-from pc_host import recording
-from pc_host.recorder import COLUMNS, RecorderNode
+from ionspark import recording
+from ionspark.recorder import COLUMNS, RecorderNode
 
 ENC = Encoder()
 
@@ -87,17 +87,17 @@ def test_a_field_comes_from_the_first_table_that_has_it():
 
 
 def test_the_launcher_accounts_for_a_cycle_no_recorder_heard(tmp_path):
-    import ionspark_launch
+    import ionspark.lab.buses
 
     record(tmp_path, [m for k in (0, 1, 3) for m in cycle_frames(k)])
-    rec = ionspark_launch.account_recordings(tmp_path, [tmp_path], 4, (1,))
+    rec = ionspark.lab.summary.account_recordings(tmp_path, [tmp_path], 4, (1,))
     assert rec["rows_missing"] == 1 and rec["gaps"] == [[2, 2]]
     assert rec["segments"] == [{"out": ".", "log": True, "log_salvaged": False,
                                 "table_from": "cycles.csv", "rows": 3, "cycles": [0, 3]}]
     rows = recording.read_table(tmp_path / "cycles.csv")
     assert [int(r["cycle"]) for r in rows] == [0, 1, 2, 3]
     summary = {"recording": rec}
-    assert ionspark_launch._lacking(summary) == (
+    assert ionspark.lab.summary._lacking(summary) == (
         "1 of 4 cylinder-cycles lack data: 1 not recorded (cycles 2)")
 
 

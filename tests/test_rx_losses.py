@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import can
 import pytest
 
-import ionspark_launch
+import ionspark.lab.buses
 from dbc import bus_load, load_contract
 from dbc.runtime import (
     CAN_ERR_CRTL,
@@ -55,7 +55,7 @@ def test_the_receive_buffer_holds_the_busiest_schedule_of_the_dbc_for_the_stall(
         assert bus_load(rpm, cyl, classic=classic)["frames_per_s"] < fps
     wanted = receive_buffer_bytes(LIMITS.rpm_max)
     assert wanted == math.ceil(fps * STALL_S) * SKB_TRUESIZE
-    assert wanted == ionspark_launch.receive_buffer_size()
+    assert wanted == ionspark.lab.buses.receive_buffer_size()
     assert wanted // SKB_TRUESIZE > 50 * 278  # the kernel's default holds 278 frames
     assert receive_buffer_bytes(LIMITS.rpm_max, stall_s=0.25) < wanted
 
@@ -73,12 +73,12 @@ def test_recvmsg_control_messages_give_the_timestamp_and_the_drop_count():
 def test_a_short_receive_buffer_is_one_line_saying_how_to_raise_it():
     short = SimpleNamespace(channel="vcan0", rcvbuf_wanted=12_933_888, rcvbuf_bytes=425_984,
                             rmem_max_needed=6_466_944)
-    line = ionspark_launch.rcvbuf_warning(short)
+    line = ionspark.lab.buses.rcvbuf_warning(short)
     assert "\n" not in line and "vcan0" in line and "425984 bytes (555 frames)" in line
     assert "sudo sysctl -w net.core.rmem_max=6466944" in line
-    assert ionspark_launch.rcvbuf_warning(
+    assert ionspark.lab.buses.rcvbuf_warning(
         SimpleNamespace(channel="vcan0", rcvbuf_wanted=100, rcvbuf_bytes=100)) is None
-    assert ionspark_launch.rcvbuf_warning(can.Bus(interface="virtual")) is None
+    assert ionspark.lab.buses.rcvbuf_warning(can.Bus(interface="virtual")) is None
 
 
 # ------------------------------------------------------------------ the node runner
@@ -161,7 +161,7 @@ def test_a_listener_stopped_still_gets_the_frames_already_queued(drain):
 
 
 def test_the_recorder_is_the_node_that_drains():
-    from pc_host.recorder import RecorderNode
+    from ionspark.recorder import RecorderNode
     from plant.node import PlantNode
 
     assert RecorderNode.drain_on_stop and not PlantNode.drain_on_stop
@@ -196,10 +196,10 @@ class FakeProc:
 
 def test_nodes_stop_plant_first_and_recorder_last_each_group_waited_for():
     log: list = []
-    procs = {r: FakeProc(r, log) for r in ionspark_launch.ROLES}  # start order
-    ionspark_launch._stop_all(procs)
-    assert sorted(r for g in ionspark_launch.STOP_ORDER for r in g) == sorted(
-        ionspark_launch.ROLES)
+    procs = {r: FakeProc(r, log) for r in ionspark.lab.options.ROLES}  # start order
+    ionspark.lab.supervise._stop_all(procs)
+    assert sorted(r for g in ionspark.lab.supervise.STOP_ORDER for r in g) == sorted(
+        ionspark.lab.options.ROLES)
     assert log[:2] == [("term", "plant"), ("exited", "plant")]
     assert log[-2:] == [("term", "recorder"), ("exited", "recorder")]
     middle = log[2:-2]
@@ -213,7 +213,7 @@ SC = SimpleNamespace(name="t", pace="lockstep", cycles=24)
 
 def _nodes(**changes) -> dict:
     nodes = {r: {"node": r, "faults": {}, "kernel_drops": 0, "rcvbuf_bytes": 12_933_888,
-                 "controller_overruns": 0} for r in ionspark_launch.ROLES}
+                 "controller_overruns": 0} for r in ionspark.lab.options.ROLES}
     nodes["plant"]["cylinder_cycles"] = 24
     nodes["recorder"].update(rows=24, incomplete_rows=0)
     for key, value in changes.items():
@@ -223,18 +223,18 @@ def _nodes(**changes) -> dict:
 
 
 def test_a_run_without_losses_is_complete():
-    s = ionspark_launch.summarise(SC, _nodes(), 1.0, {}, True)
+    s = ionspark.lab.summary.summarise(SC, _nodes(), 1.0, {}, True)
     assert s["complete"] and s["incomplete"] == {}
     assert s["kernel_drops"] == 0 and s["controller_overruns"] == 0
     virtual = _nodes()
     for n in virtual.values():
         n.update(kernel_drops=None, rcvbuf_bytes=None)
-    s = ionspark_launch.summarise(SC, virtual, 1.0, {}, True)
+    s = ionspark.lab.summary.summarise(SC, virtual, 1.0, {}, True)
     assert s["complete"] and s["kernel_drops"] is None
 
 
 def test_kernel_drops_make_a_run_incomplete_and_say_where():
-    s = ionspark_launch.summarise(SC, _nodes(recorder__kernel_drops=68, host__kernel_drops=2,
+    s = ionspark.lab.summary.summarise(SC, _nodes(recorder__kernel_drops=68, host__kernel_drops=2,
                                              recorder__incomplete_rows=5), 1.0, {}, True)
     assert not s["complete"] and s["kernel_drops"] == 70
     rec = s["incomplete"]["recorder"]
@@ -242,23 +242,24 @@ def test_kernel_drops_make_a_run_incomplete_and_say_where():
                           "buffer 12933888 bytes, 16841 frames")
     assert "cycles.csv has 5 incomplete rows" in rec
     assert s["incomplete"]["host"].startswith("host lost 2 frames")
-    small = ionspark_launch.summarise(SC, _nodes(ecu__kernel_drops=1, ecu__rcvbuf_bytes=425_984),
-                                      1.0, {}, True)
+    small = ionspark.lab.summary.summarise(
+        SC, _nodes(ecu__kernel_drops=1, ecu__rcvbuf_bytes=425_984),
+        1.0, {}, True)
     assert "425984 bytes of the 12933888 wanted" in small["incomplete"]["ecu"]
     assert "net.core.rmem_max=6466944" in small["incomplete"]["ecu"]
 
 
 def test_missing_rows_overruns_and_the_gateways_drops_make_a_run_incomplete():
-    s = ionspark_launch.summarise(SC, _nodes(recorder__rows=20), 1.0, {}, True)
+    s = ionspark.lab.summary.summarise(SC, _nodes(recorder__rows=20), 1.0, {}, True)
     assert s["incomplete"] == {
         "recorder": "recorder: cycles.csv has 20 rows for the plant's 24 cylinder-cycles"}
-    s = ionspark_launch.summarise(SC, _nodes(ecu__controller_overruns=1), 1.0, {}, True)
+    s = ionspark.lab.summary.summarise(SC, _nodes(ecu__controller_overruns=1), 1.0, {}, True)
     assert not s["complete"] and s["controller_overruns"] == 1
     assert "1 overrun" in s["incomplete"]["ecu"]
     virtual = _nodes()
     for n in virtual.values():
         n.update(kernel_drops=None, rcvbuf_bytes=None)
-    s = ionspark_launch.summarise(SC, virtual, 1.0, {}, True,
+    s = ionspark.lab.summary.summarise(SC, virtual, 1.0, {}, True,
                                   gateway={"kernel_drops": 3, "rcvbuf_bytes": 12_933_888})
     assert not s["complete"] and s["kernel_drops"] == 3
     assert s["incomplete"]["gateway"].startswith("gateway lost 3 frames")
@@ -266,15 +267,15 @@ def test_missing_rows_overruns_and_the_gateways_drops_make_a_run_incomplete():
 
 def test_ionspark_run_says_why_a_run_is_incomplete_in_one_line_and_exits_2(
         tmp_path, monkeypatch, capsys):
-    import ionspark
+    import ionspark.cli
 
     def lossy_run(sc, *args, **kwargs):
-        return ionspark_launch.summarise(sc, _nodes(recorder__kernel_drops=68,
+        return ionspark.lab.summary.summarise(sc, _nodes(recorder__kernel_drops=68,
                                                     plant__cylinder_cycles=0,
                                                     recorder__rows=0), 1.0, {}, True)
 
-    monkeypatch.setattr(ionspark_launch, "run_threads", lossy_run)
-    rc = ionspark.main(["run", "--cycles", "3", "--quiet", "--no-plots", "--out",
+    monkeypatch.setattr(ionspark.lab.experiment, "run_threads", lossy_run)
+    rc = ionspark.cli.main(["run", "--cycles", "3", "--quiet", "--no-plots", "--out",
                         str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1, err

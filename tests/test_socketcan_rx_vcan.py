@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import pytest
 
-import ionspark_launch  # first: it imports python-can without asammdf
+import ionspark.lab.buses  # first: it imports python-can without asammdf
 from dbc.socketcan_rx import SKB_TRUESIZE, SocketcanRxBus
 
 pytestmark = pytest.mark.vcan
@@ -81,9 +81,9 @@ def test_the_launcher_sizes_every_socketcan_receive_buffer_as_computed(vcan_chan
     kernel grants less (no root, rmem_max), one line on stderr says how to raise it."""
     args = argparse.Namespace(interface="socketcan", channel=vcan_channel, classic=False,
                               bitrate=None, data_bitrate=None)
-    wanted = ionspark_launch.receive_buffer_size()
+    wanted = ionspark.lab.buses.receive_buffer_size()
     capfd.readouterr()
-    bus = ionspark_launch.open_bus(args)
+    bus = ionspark.lab.buses.open_bus(args)
     try:
         err = capfd.readouterr().err
         assert isinstance(bus, SocketcanRxBus)

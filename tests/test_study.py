@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-import ionspark
-from pc_host.study import (
+import ionspark.cli
+from ionspark.studies.efficiency import (
     Disturbance,
     OfflineLoop,
     StudyConfig,
@@ -48,7 +48,7 @@ def test_offline_loop_is_the_live_loop_frame_for_frame(tmp_path, controller):
     scenario = tmp_path / "steady.toml"
     scenario.write_text(STEADY.format(cycles=cycles, seed=seed))
     out = tmp_path / "run"
-    assert ionspark.main(["run", "--scenario", str(scenario), "--controller", controller,
+    assert ionspark.cli.main(["run", "--scenario", str(scenario), "--controller", controller,
                           "--out", str(out), "--quiet", "--no-plots"]) == 0
     with open(out / "cycles.csv", newline="") as f:
         live = list(csv.DictReader(f))
@@ -121,7 +121,7 @@ def test_study_reproduces_the_known_losses(small):
 
 
 def test_fixed_spark_at_mbt_beats_every_other_fixed_spark_on_the_same_draws():
-    from pc_host.study import _engine, fixed_spark_works
+    from ionspark.studies.efficiency import _engine, fixed_spark_works
 
     cfg = StudyConfig(cycles=60, warmup=0)
     engine = Disturbance().apply(_engine(cfg))
@@ -133,7 +133,7 @@ def test_fixed_spark_at_mbt_beats_every_other_fixed_spark_on_the_same_draws():
 
 
 def test_cli_json_contract_and_errors(capsys):
-    assert ionspark.main(["study", "efficiency", "--json", "--quiet", "--water", "0",
+    assert ionspark.cli.main(["study", "efficiency", "--json", "--quiet", "--water", "0",
                           "--burn", "1", "--c1", "2", "--cycles", "40", "--warmup", "10",
                           "--controller", "thesis"]) == 0
     res = json.loads(capsys.readouterr().out)
@@ -142,10 +142,10 @@ def test_cli_json_contract_and_errors(capsys):
     # C1 x 2 moves the optimal PPP to ~20 deg: a 16 deg reference loses
     assert res["rows"][0]["mbt_ppp_deg"] > 19.0
     assert res["closed_loop_loss_pct"] > 0.3
-    assert ionspark.main(["study", "efficiency", "--controller", "nope"]) == 2
+    assert ionspark.cli.main(["study", "efficiency", "--controller", "nope"]) == 2
     assert "unknown controller" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exc:
-        ionspark.main(["study", "efficiency", "--water", "x"])
+        ionspark.cli.main(["study", "efficiency", "--water", "x"])
     assert exc.value.code == 2
 
 
@@ -195,7 +195,7 @@ def test_a_reference_below_the_ppp_minimum_is_charged_the_clamp():
 
 
 def test_cli_calibrated_reference(capsys):
-    assert ionspark.main(["study", "efficiency", "--json", "--quiet", "--water", "0",
+    assert ionspark.cli.main(["study", "efficiency", "--json", "--quiet", "--water", "0",
                           "--burn", "1", "--c1", "1,2", "--cycles", "40", "--warmup", "10",
                           "--ppp-ref", "calibrated"]) == 0
     res = json.loads(capsys.readouterr().out)
@@ -209,8 +209,8 @@ def test_cli_calibrated_reference(capsys):
 def test_efficiency_figure_is_written_whole(small, tmp_path):
     import matplotlib.pyplot as plt
 
-    from pc_host.study_plots import plot_efficiency
-    from plant.figure_io import save_figure
+    from ionspark.results.figure_io import save_figure
+    from ionspark.studies.efficiency_plots import plot_efficiency
 
     _, res = small
     path = plot_efficiency(res, tmp_path / "figs")

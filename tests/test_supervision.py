@@ -11,18 +11,18 @@ import pytest
     (["--restart", "host,oops"], "oops"),
 ])
 def test_restart_names_only_nodes_that_can_be_restarted(argv, message, capsys, tmp_path):
-    import ionspark
+    import ionspark.cli
 
     with pytest.raises(SystemExit) as e:
-        ionspark.main(["run", "--cycles", "2", "--out", str(tmp_path), *argv])
+        ionspark.cli.main(["run", "--cycles", "2", "--out", str(tmp_path), *argv])
     assert e.value.code == 2
     assert message in capsys.readouterr().err
 
 
 def test_supervision_needs_the_nodes_as_processes(capsys, tmp_path):
-    import ionspark
+    import ionspark.cli
 
-    assert ionspark.main(["run", "--cycles", "2", "--quiet", "--out", str(tmp_path),
+    assert ionspark.cli.main(["run", "--cycles", "2", "--quiet", "--out", str(tmp_path),
                           "--keep-going"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "supervise node processes" in err[0]

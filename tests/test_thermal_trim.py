@@ -9,8 +9,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from ionspark.studies.efficiency import StudyConfig, efficiency
 from pc_host.controller import ControlInput, get_controller
-from pc_host.study import StudyConfig, efficiency
 from pc_host.thermal_trim import (
     DEFAULT,
     FLOOR_UA,
@@ -228,8 +228,8 @@ def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
     to; the recorder decodes it into cycles.csv and summary.json has the trims."""
     import json
 
-    import ionspark
-    from pc_host.analysis import read_cycles
+    import ionspark.cli
+    from ionspark.results.analysis import read_cycles
 
     scenario = tmp_path / "steady.toml"
     scenario.write_text('description = "adaptive, steady"\ncycles = 160\npace = "lockstep"\n'
@@ -237,7 +237,7 @@ def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):
                         'ppp_ref_deg = 16.0\ncontroller = false\n'
                         '[[timeline]]\ncycle = 20\ncontroller = true\n')
     out = tmp_path / "run"
-    assert ionspark.main(["run", "--scenario", str(scenario), "--controller", "adaptive",
+    assert ionspark.cli.main(["run", "--scenario", str(scenario), "--controller", "adaptive",
                           "--out", str(out), "--quiet", "--no-plots"]) == 0
     c = read_cycles(out / "cycles.csv")
     used, trim = c["ppp_ref_used_deg"], c["reference_trim_deg"]
@@ -303,8 +303,8 @@ def test_on_the_plant_the_trim_follows_heat_transfer_and_wins_work(heat_transfer
 def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_path, capsys):
     import json
 
-    import ionspark
-    from pc_host.analysis import read_cycles
+    import ionspark.cli
+    from ionspark.results.analysis import read_cycles
 
     data = DEFAULT.to_json()
     for row in data["points"]:
@@ -315,7 +315,7 @@ def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_pa
     out = tmp_path / "run"
     argv = ["run", "--scenario", "reference-steps", "--cycles", "90", "--controller",
             "adaptive", "--out", str(out), "--quiet", "--no-plots"]
-    assert ionspark.main([*argv, "--trim-calibration", str(good)]) == 0
+    assert ionspark.cli.main([*argv, "--trim-calibration", str(good)]) == 0
     c = read_cycles(out / "cycles.csv")
     assert (c["reference_trim_deg"] == 0.0).all()
 
@@ -323,7 +323,7 @@ def test_a_calibration_file_of_ones_own_is_used_and_a_bad_one_is_one_line(tmp_pa
     bad.write_text('{"rpm": [1500.0], "map_kpa": [55.0], "points": [[{"ppp0_deg": 16}]]}')
     for path, what in ((bad, "lacks f0"), (tmp_path / "none.json", "No such file")):
         capsys.readouterr()
-        assert ionspark.main([*argv, "--trim-calibration", str(path)]) == 2
+        assert ionspark.cli.main([*argv, "--trim-calibration", str(path)]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and str(path) in err and what in err
 

@@ -1,0 +1,250 @@
+"""Opening the CAN bus a run names: python-can's interfaces, SocketCAN checked first, every
+failure one line."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+from ionspark.lab.errors import LaunchError
+from ionspark.lab.options import RunOptions
+
+
+def _import_can():
+    """``import can``, without its MF4 support when nothing imported python-can yet.
+
+    ``can.io`` imports asammdf (and with it pandas, sympy, canmatrix...) for
+    its MF4 reader and writer whenever asammdf is installed: measured 1.2-1.9 s
+    of every ionspark process's start on a PC and 40 s in the emulated vcan
+    guest, five times per run in processes. ionspark logs candump text and
+    never reads or writes MF4, so asammdf is hidden while python-can imports
+    (``can.MF4Reader``/``MF4Writer`` then say asammdf is missing) and is
+    importable again afterwards.
+    """
+    if "can" in sys.modules or "asammdf" in sys.modules:
+        import can
+    else:
+        sys.modules["asammdf"] = None  # type: ignore[assignment] - ImportError on import
+        try:
+            import can
+        finally:
+            if sys.modules.get("asammdf", 0) is None:
+                del sys.modules["asammdf"]
+    return can
+
+
+can = _import_can()
+
+
+# ------------------------------------------------------------------ buses
+DEFAULT_CHANNEL = "vcan0"
+
+
+CANFD_MTU = 72
+
+
+def bus_config(args: RunOptions) -> dict:
+    """The python-can keyword arguments of the bus the command line names.
+
+    ``--interface config`` takes interface, channel and adapter settings from
+    python-can's own configuration (``can.rc``, ``CAN_INTERFACE`` /
+    ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG``, ``~/.canrc``,
+    ``/etc/can.conf``); ``--channel``, ``--bitrate``, ``--data-bitrate`` and
+    ``--classic`` given on the command line win over it.
+    """
+    iface = args.interface or "virtual"
+    cfg: dict = {}
+    if iface == "config":
+        try:
+            cfg = {k: v for k, v in can.util.load_config().items() if v is not None}
+        except (can.CanError, ValueError) as exc:
+            raise LaunchError(f"python-can's configuration names no usable interface ({exc}); "
+                             "set CAN_INTERFACE and CAN_CHANNEL, or write ~/.canrc "
+                             "([default] interface = socketcan, channel = vcan0)") from None
+        if not cfg.get("interface"):
+            raise LaunchError("python-can's configuration names no interface: set "
+                             "CAN_INTERFACE and CAN_CHANNEL, or write ~/.canrc")
+    else:
+        cfg["interface"] = iface
+    # vcan0 by default where the name means something; an adapter picks its own
+    # (pcan: PCAN_USBBUS1, ...) when there is no channel at all
+    default = DEFAULT_CHANNEL if cfg["interface"] in ("socketcan", "virtual") else None
+    cfg["channel"] = args.channel or cfg.get("channel") or default
+    if cfg["channel"] is None:
+        del cfg["channel"]
+    if cfg["interface"] != "virtual":
+        cfg["fd"] = not args.classic
+    if args.bitrate:
+        cfg["bitrate"] = args.bitrate
+    if args.data_bitrate:
+        cfg["data_bitrate"] = args.data_bitrate
+    return cfg
+
+
+def _socketcan_problem(channel: str, fd: bool) -> str | None:
+    """Why SocketCAN ``channel`` cannot carry this run, read from sysfs (None: no
+    reason found, or not Linux). python-can alone would open a down interface or
+    one whose MTU is too small for CAN FD and fail only at the first send."""
+    net = Path("/sys/class/net")
+    if not net.is_dir() or "/" in channel or channel in (".", ".."):
+        return None
+    dev = net / channel
+    if not dev.exists():
+        return (f"there is no network interface {channel!r} (a virtual one: sudo modprobe vcan"
+                f" && sudo ip link add dev {channel} type vcan && sudo ip link set {channel}"
+                f" mtu {CANFD_MTU} up)")
+    try:
+        flags = int((dev / "flags").read_text(), 16)
+        mtu = int((dev / "mtu").read_text())
+    except (OSError, ValueError):
+        return None
+    if not flags & 0x1:  # IFF_UP
+        return f"{channel} is down (sudo ip link set {channel} up)"
+    if fd and mtu < CANFD_MTU:
+        return (f"{channel} has MTU {mtu}, CAN FD needs {CANFD_MTU} (sudo ip link set {channel}"
+                f" down && sudo ip link set {channel} mtu {CANFD_MTU} up), or run with --classic")
+    return None
+
+
+def known_bitrates(cfg: dict) -> tuple[int, int | None] | None:
+    """(nominal, data) bit rates of the bus ``cfg`` opens where they are known: given
+    (command line, python-can's configuration) or, on a SocketCAN CAN interface, the
+    kernel's. None on the virtual bus and vcan, which have no bit timing."""
+    if cfg["interface"] == "virtual":
+        return None
+    if cfg.get("bitrate"):
+        return int(cfg["bitrate"]), cfg.get("data_bitrate")
+    if cfg["interface"] == "socketcan":
+        from dbc.bus_capacity import socketcan_bitrates
+
+        return socketcan_bitrates(cfg.get("channel", DEFAULT_CHANNEL))
+    return None
+
+
+def check_bus_capacity(sc, configs: dict, cfg: dict, classic: bool) -> None:
+    """A real-time run on a bus of known bit rates that cannot carry its schedule at the
+    scenario's top speed is refused in one line saying what would carry it."""
+    rates = known_bitrates(cfg) if sc.pace == "realtime" else None
+    if rates is None or (not classic and rates[1] is None):
+        return
+    from dbc.bus_capacity import verdict
+    from ionspark.scenario import states_after_steps
+
+    plant = configs["plant"]
+    rpm = max([sc.testcell.rpm] + [s.rpm for _, s in states_after_steps(sc.testcell,
+                                                                         sc.timeline)])
+    problem = verdict(rpm, plant.cylinders, len(plant.pressure_sensed()), classic, *rates)
+    if problem:
+        raise LaunchError(problem)
+
+
+def _describe(cfg: dict) -> str:
+    return (f"{cfg['interface']} {cfg.get('channel', '(its default channel)')}"
+            + ("" if cfg.get("fd", True) else " (classic)"))
+
+
+class _CanLogCapture(logging.Handler):
+    """python-can's warnings while an interface opens ("... without the serial module
+    installed!"): part of the one-line error if it fails, printed as usual if not."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.records: list[logging.LogRecord] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.records.append(record)
+
+    def __enter__(self):
+        self.logger = logging.getLogger("can")
+        self.propagate = self.logger.propagate
+        self.logger.addHandler(self)
+        self.logger.propagate = False
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.logger.removeHandler(self)
+        self.logger.propagate = self.propagate
+
+    def text(self) -> str:
+        return "; ".join(r.getMessage().strip() for r in self.records)
+
+    def replay(self) -> None:
+        for r in self.records:
+            logging.getLogger(r.name).handle(r)
+
+
+def receive_buffer_size() -> int:
+    """The SocketCAN receive buffer every node asks for: the DBC's busiest schedule
+    (8 cylinders, classic CAN) at the plant model's top speed, for
+    :data:`dbc.socketcan_rx.STALL_S` without reading
+    (:func:`dbc.socketcan_rx.receive_buffer_bytes`: 12,575,232 bytes)."""
+    from dbc.socketcan_rx import receive_buffer_bytes
+    from plant.params import LIMITS
+
+    return receive_buffer_bytes(LIMITS.rpm_max)
+
+
+def _make_bus(cfg: dict) -> can.BusABC:
+    """``can.Bus(**cfg)``; on SocketCAN the same arguments (python-can's
+    configuration merged in as ``can.Bus`` does) open a
+    :class:`dbc.socketcan_rx.SocketcanRxBus`, with its receive buffer sized
+    (:func:`receive_buffer_size`) and the kernel's drops counted."""
+    if cfg["interface"] != "socketcan":
+        return can.Bus(**cfg)
+    from dbc.socketcan_rx import SocketcanRxBus
+
+    kwargs = can.util.load_config(config=cfg)
+    del kwargs["interface"]
+    channel = kwargs.pop("channel", "")
+    kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
+    return SocketcanRxBus(channel, **kwargs)
+
+
+def rcvbuf_warning(bus: can.BusABC) -> str | None:
+    """One line when the kernel granted ``bus`` a smaller receive buffer than it
+    asked for (not root, ``net.core.rmem_max`` too small), saying how to raise it."""
+    wanted, got = getattr(bus, "rcvbuf_wanted", None), getattr(bus, "rcvbuf_bytes", None)
+    if wanted is None or got is None or got >= wanted:
+        return None
+    from dbc.socketcan_rx import SKB_TRUESIZE, STALL_S
+
+    frames = -(-got // SKB_TRUESIZE)  # it takes a frame while it holds less than got
+    return (f"ionspark: {bus.channel}: receive buffer {got} bytes ({frames} frames),"
+            f" {wanted} wanted ({STALL_S:g} s of the busiest traffic): the kernel may drop"
+            f" frames while a node is busy (counted in kernel_drops); run as root or raise"
+            f" the limit: sudo sysctl -w net.core.rmem_max={bus.rmem_max_needed}")
+
+
+def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
+    """A python-can bus from the command line (or python-can's own config); any
+    failure is one line (a :class:`LaunchError`, exit 2) saying what to do. On
+    SocketCAN, a receive buffer smaller than needed is one line on stderr."""
+    cfg = dict(cfg or bus_config(args))
+    where = f"cannot open CAN interface {cfg['interface']!r}" + (
+        f" channel {cfg['channel']!r}" if "channel" in cfg else "")
+    if cfg["interface"] == "socketcan":
+        problem = _socketcan_problem(cfg["channel"], cfg.get("fd", False))
+        if problem:
+            raise LaunchError(f"{where}: {problem}")
+    with _CanLogCapture() as said:
+        try:
+            bus = _make_bus(cfg)
+        except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
+            hint = ""
+            if cfg["interface"] == "socketcan" and getattr(exc, "errno", None) == 97:
+                hint = (" (this kernel has no SocketCAN: sudo modprobe can-raw, or run under "
+                        ".ci/uml-vcan)")
+            elif said.records:
+                hint = f" (python-can: {said.text()})"
+            error = f"{where}: {exc}{hint}"
+        else:
+            error = None
+    if error is not None:
+        raise LaunchError(error)
+    said.replay()
+    warning = rcvbuf_warning(bus)
+    if warning:
+        print(warning, file=sys.stderr)
+    return bus
+
