@@ -10,13 +10,14 @@ plain float arithmetic on the small table (the numbers of scipy's
 
 from __future__ import annotations
 
-import bisect
 import csv
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
+from dbc.maps import bilinear
 
 DEFAULT_MAP = "base_map.csv"
 
@@ -51,10 +52,7 @@ class BaseMap:
     def lookup(self, rpm: float, map_kpa: float) -> float:
         """Bilinear interpolation, the point clamped to the grid."""
         ms, rs = self._axes
-        (i, tm), (j, tr) = _cell(ms, map_kpa), _cell(rs, rpm)
-        v = self._table
-        return (v[i][j] * (1.0 - tm) * (1.0 - tr) + v[i][j + 1] * (1.0 - tm) * tr
-                + v[i + 1][j] * tm * (1.0 - tr) + v[i + 1][j + 1] * tm * tr)
+        return bilinear(self._table, ms, rs, map_kpa, rpm)
 
     def save(self, path: str | Path) -> None:
         with open(path, "w", newline="") as f:
@@ -92,11 +90,3 @@ class BaseMap:
             return cls(rpm, map_kpa, table)
         except ValueError as exc:  # its checks say "base map: ..."
             raise ValueError(str(exc).replace("base map:", f"base map {name}:", 1)) from None
-
-
-def _cell(axis: list[float], x: float) -> tuple[int, float]:
-    """Lower index of the grid cell holding x (clamped to the axis) and the
-    normalised distance from its lower edge."""
-    x = min(max(float(x), axis[0]), axis[-1])
-    i = min(max(bisect.bisect_left(axis, x) - 1, 0), len(axis) - 2)
-    return i, (x - axis[i]) / (axis[i + 1] - axis[i])

@@ -178,7 +178,7 @@ class EstimateBatch(Sequence):
 
 
 @dataclass(frozen=True)
-class Cycle:
+class WindowedCycle:
     """One cylinder-cycle after the ignition window.
 
     ``ion_ua``: the current less its baseline; ``i0``: first sample after
@@ -463,7 +463,7 @@ def daq_floor_ua() -> float:
 
 def prepare(theta_deg, ion_ua, spark_advance_deg: float, rpm: float,
             extra_deg: float = DEFAULT_EXTRA_DEG, baseline: np.ndarray | None = None,
-            floor_ua: float | None = None) -> Cycle:
+            floor_ua: float | None = None) -> WindowedCycle:
     """One cycle checked, its window found and its baseline taken off:
     ``baseline`` is the tracking state of :func:`_track_baseline` (updated),
     None for this cycle's own measurement alone; ``floor_ua`` the bottom of
@@ -481,8 +481,9 @@ def prepare(theta_deg, ion_ua, spark_advance_deg: float, rpm: float,
         raise ValueError("non-finite input")
     base = _track_baseline(np.zeros(2) if baseline is None else baseline, measured)
     step = float(theta[-1] - theta[0]) / (theta.size - 1)
-    return Cycle(theta, ion - base, i0, sd, float(_charge(raw, base, ks, theta.size, step)),
-                 float(spark_advance_deg), float(rpm), float(extra_deg))
+    return WindowedCycle(theta, ion - base, i0, sd,
+                         float(_charge(raw, base, ks, theta.size, step)),
+                         float(spark_advance_deg), float(rpm), float(extra_deg))
 
 
 class Estimator(ABC):
@@ -523,7 +524,7 @@ class Estimator(ABC):
             return None
         return statistics.median(self._charges)
 
-    def is_misfire(self, cyc: Cycle) -> bool:
+    def is_misfire(self, cyc: WindowedCycle) -> bool:
         """Charge below both a fraction of the expected charge and a noise bound."""
         th = cyc.theta_deg
         n = th.size - int(np.searchsorted(th, -cyc.spark_advance_deg))
@@ -551,7 +552,7 @@ class Estimator(ABC):
             return Estimate(math.nan, "failed", math.nan)
         return self._status(cyc, ppp, fit, post_flame)
 
-    def _status(self, cyc: Cycle, ppp: float, fit: float, post_flame: bool) -> Estimate:
+    def _status(self, cyc: WindowedCycle, ppp: float, fit: float, post_flame: bool) -> Estimate:
         th = cyc.theta_deg
         if (not post_flame or ppp < self.prior.ppp_min_deg  # a current, but no post flame
                 or ppp + cyc.spark_advance_deg < self.prior.ppp_delay_min_deg):
@@ -642,8 +643,8 @@ class Estimator(ABC):
         :meth:`_estimate` and the status logic one row at a time."""
         out = []
         for k in rows.tolist():
-            cyc = Cycle(theta, ion[k], int(i0[k]), float(sd[k]), float(charge[k]), float(sa[k]),
-                        float(rpm[k]), float(self.extra_deg))
+            cyc = WindowedCycle(theta, ion[k], int(i0[k]), float(sd[k]), float(charge[k]),
+                                float(sa[k]), float(rpm[k]), float(self.extra_deg))
             try:
                 ppp, fit, post_flame = self._estimate(cyc)
             except (ValueError, FloatingPointError, np.linalg.LinAlgError):
@@ -655,16 +656,16 @@ class Estimator(ABC):
         return np.array(ppp, dtype=float), np.array(code, dtype=int), np.array(fit, dtype=float)
 
     @abstractmethod
-    def _estimate(self, cyc: Cycle) -> tuple[float, float, bool]:
+    def _estimate(self, cyc: WindowedCycle) -> tuple[float, float, bool]:
         """(PPP deg, fit, whether a post flame was found) of a fired cycle."""
 
-    def _lone_ok(self, cyc: Cycle) -> bool:
+    def _lone_ok(self, cyc: WindowedCycle) -> bool:
         """Whether the ignition window is long enough to hide a flame front
         (PostFlamePrior.lone_window_min_deg)."""
         window = float(cyc.theta_deg[min(cyc.i0, cyc.theta_deg.size - 1)])
         return window + cyc.spark_advance_deg >= self.prior.lone_window_min_deg
 
-    def _delay_ok(self, cyc: Cycle, ppp: float, flame_front_deg: float) -> bool:
+    def _delay_ok(self, cyc: WindowedCycle, ppp: float, flame_front_deg: float) -> bool:
         """PostFlamePrior.delay_ratio_min (see :func:`_delay_ratio`); True when
         the flame front is unknown."""
         ig = -cyc.spark_advance_deg
@@ -693,7 +694,7 @@ def _per_row(x, rows: int) -> np.ndarray:
 _REGISTRY: dict[str, type[Estimator]] = {}
 
 
-def register(cls: type[Estimator]) -> type[Estimator]:
+def register_estimator(cls: type[Estimator]) -> type[Estimator]:
     if not cls.name or cls.name in _REGISTRY:
         raise ValueError(f"estimator name {cls.name!r} empty or taken")
     _REGISTRY[cls.name] = cls
@@ -715,13 +716,13 @@ def get_estimator(name: str, **kwargs) -> Estimator:
     return cls(**kwargs)
 
 
-@register
+@register_estimator
 class KullbackRaw(Estimator):
     """Publ. 2 Sec. 5 as printed: mu2 of the best split of the windowed current."""
 
     name = "kullback-raw"
 
-    def _estimate(self, cyc: Cycle) -> tuple[float, float, bool]:
+    def _estimate(self, cyc: WindowedCycle) -> tuple[float, float, bool]:
         res = kb.kullback(cyc.theta_deg, cyc.windowed)
         if res.t_index < 0:
             return math.nan, math.nan, False
@@ -732,7 +733,7 @@ class KullbackRaw(Estimator):
         return res.mu2_deg, fit, found
 
 
-@register
+@register_estimator
 class KullbackCorrected(Estimator):
     """Kullback with the overlapping-mode correction (pc_host.kullback)."""
 
@@ -744,7 +745,7 @@ class KullbackCorrected(Estimator):
         self._n = 0
         self._scratch: tuple[np.ndarray, ...] = ()
 
-    def _kernel(self, cyc: Cycle) -> np.ndarray:
+    def _kernel(self, cyc: WindowedCycle) -> np.ndarray:
         n = cyc.theta_deg.size
         if self._n != n:
             self._n = n
@@ -755,7 +756,7 @@ class KullbackCorrected(Estimator):
                                      kb.is_uniform(cyc.theta_deg), *self._scratch, out)
         return out
 
-    def _estimate(self, cyc: Cycle) -> tuple[float, float, bool]:
+    def _estimate(self, cyc: WindowedCycle) -> tuple[float, float, bool]:
         r = dict(zip(kb.CORR_FIELDS, self._kernel(cyc).tolist(), strict=True))
         if not math.isfinite(r["ppp_deg"]):  # no admissible split: flame front only
             return math.nan, math.nan, False
@@ -796,7 +797,7 @@ class _LeastSquares(Estimator):
         super().__init__(**kwargs)
         self._start = KullbackCorrected(prior=self.prior, extra_deg=self.extra_deg)
 
-    def _starts(self, cyc: Cycle) -> list[list[tuple[float, float, float]]]:
+    def _starts(self, cyc: WindowedCycle) -> list[list[tuple[float, float, float]]]:
         r = dict(zip(kb.CORR_FIELDS, self._start._kernel(cyc).tolist(), strict=True))
         th, y = cyc.theta_deg, cyc.ion_ua
         i0 = cyc.i0
@@ -819,7 +820,7 @@ class _LeastSquares(Estimator):
         before = [(0.6 * ff_h, ff_c - gap, 2.5), (ff_h, ff_c, 2.5), (pf_h, pf_c, pf_sd)]
         return [after, before]
 
-    def _estimate(self, cyc: Cycle) -> tuple[float, float, bool]:
+    def _estimate(self, cyc: WindowedCycle) -> tuple[float, float, bool]:
         th = cyc.theta_deg[cyc.i0:]
         y = cyc.ion_ua[cyc.i0:]  # unclipped: zero-mean noise does not bias least squares
         ig = -cyc.spark_advance_deg
@@ -838,7 +839,7 @@ class _LeastSquares(Estimator):
         return pf_c, best.fit, bool(found)
 
 
-@register
+@register_estimator
 class Lsq2(_LeastSquares):
     """Publ. 1 eq. 3: flame front + post flame, least squares."""
 
@@ -846,7 +847,7 @@ class Lsq2(_LeastSquares):
     n_flame_front = 1
 
 
-@register
+@register_estimator
 class Lsq3(_LeastSquares):
     """Double flame front + post flame (Publ. 1 Fig. 11), least squares."""
 

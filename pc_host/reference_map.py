@@ -26,6 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dbc.maps import bilinear
+
 ANCHOR_RPM = 1500.0
 ANCHOR_MAP_KPA = 55.0
 
@@ -55,18 +57,15 @@ class ReferenceMap:
             raise ValueError("reference map: table shape does not match its axes")
         if np.any(np.diff(self.rpm) <= 0) or np.any(np.diff(self.map_kpa) <= 0):
             raise ValueError("reference map: axes must be strictly increasing")
+        # Python floats for the per-cycle lookup
+        object.__setattr__(self, "_grid", (self.ppp_deg.astype(float).tolist(),
+                                           self.map_kpa.astype(float).tolist(),
+                                           self.rpm.astype(float).tolist()))
 
     def lookup(self, rpm: float, map_kpa: float) -> float:
         """Bilinear, clamped to the grid."""
-        x = min(max(float(rpm), self.rpm[0]), self.rpm[-1])
-        y = min(max(float(map_kpa), self.map_kpa[0]), self.map_kpa[-1])
-        i = min(int(np.searchsorted(self.rpm, x, side="right")) - 1, len(self.rpm) - 2)
-        j = min(int(np.searchsorted(self.map_kpa, y, side="right")) - 1, len(self.map_kpa) - 2)
-        tx = (x - self.rpm[i]) / (self.rpm[i + 1] - self.rpm[i])
-        ty = (y - self.map_kpa[j]) / (self.map_kpa[j + 1] - self.map_kpa[j])
-        t = self.ppp_deg
-        return float((1 - ty) * ((1 - tx) * t[j, i] + tx * t[j, i + 1])
-                     + ty * ((1 - tx) * t[j + 1, i] + tx * t[j + 1, i + 1]))
+        table, map_axis, rpm_axis = self._grid
+        return bilinear(table, map_axis, rpm_axis, map_kpa, rpm)
 
     def shift(self, rpm: float, map_kpa: float) -> float:
         """How far the optimum at (rpm, MAP) lies from the anchor's, deg."""

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.maps import bilinear_weights
+
 PEAK_WINDOW_DEG = (8.0, 30.0)  # deg ATDC: where the post-flame hump peaks
 LATE_FROM_DEG = 25.0  # deg ATDC: the post-flame tail, flame front long gone
 FLOOR_UA = 1e-2  # below the ADC's resolution: a missing hump is "very small", not -inf
@@ -214,10 +216,8 @@ class TrimCalibration:
 
     def at(self, rpm: float, map_kpa: float) -> TrimPoint:
         """Every field bilinear in speed and load, clamped to the grid."""
-        (i, u), (j, v) = _cell(self.rpm, rpm), _cell(self.map_kpa, map_kpa)
-        corners = [(self.points[jj][ii], (1 - u if ii == i else u) * (1 - v if jj == j else v))
-                   for jj in {j, min(j + 1, len(self.map_kpa) - 1)}
-                   for ii in {i, min(i + 1, len(self.rpm) - 1)}]
+        corners = [(self.points[jj][ii], w)
+                   for jj, ii, w in bilinear_weights(self.map_kpa, self.rpm, map_kpa, rpm)]
         return TrimPoint(**{
             name: _weighted([getattr(p, name) for p, _ in corners], [w for _, w in corners])
             for name in _POINT_FIELDS})
@@ -259,15 +259,6 @@ class TrimCalibration:
                                                "min_cycles", "max_trim_deg") if k in data})
         except (TypeError, ValueError) as exc:
             raise ValueError(f"thermal trim calibration: {exc}") from None
-
-
-def _cell(axis: tuple[float, ...], x: float) -> tuple[int, float]:
-    """Lower index and weight of ``x`` on ``axis`` (clamped)."""
-    if len(axis) == 1:
-        return 0, 0.0
-    x = min(max(x, axis[0]), axis[-1])
-    i = min(int(np.searchsorted(axis, x, side="right")) - 1, len(axis) - 2)
-    return i, (x - axis[i]) / (axis[i + 1] - axis[i])
 
 
 def _weighted(values: list, weights: list[float]) -> float | tuple[float, ...]:

@@ -124,7 +124,8 @@ def nominal_parameters(model: MotoredModel, trace: PressureTrace,
     fixed = dict(fixed or {})
     unknown = set(fixed) - set(IDENTIFY_PARAMETERS)
     if unknown:
-        raise ValueError(f"unknown parameter(s) {sorted(unknown)} (known: {', '.join(IDENTIFY_PARAMETERS)})")
+        raise ValueError(f"unknown parameter(s) {sorted(unknown)} "
+                         f"(known: {', '.join(IDENTIFY_PARAMETERS)})")
     g, hr = model.geometry, model.heat_release
     th = {"gamma300": hr.gamma300, "theta0_deg": 0.0, "gain": 1.0, "c1": hr.c1,
           "tw_k": hr.t_w_k, "tivc_k": hr.t_ivc_k, "vc_m3": g.clearance_m3,
