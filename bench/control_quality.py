@@ -150,11 +150,11 @@ def floor_settle(scenario: str) -> dict:
     the reference one cycle late through the rate limit (3 deg/cycle of
     spark, 0.9 deg PPP per deg)."""
 
-    from ionspark.lab.config import load
+    from ionspark.lab.config import load_run
     from ionspark.lab.options import RunOptions
     from ionspark.results.analysis import step_metrics
 
-    sc, _ = load(RunOptions(scenario=scenario))
+    sc, _ = load_run(RunOptions(scenario=scenario))
     ref = np.full(sc.cycles, sc.testcell.ppp_ref_deg)
     for ev in sc.timeline:
         if getattr(ev, "ppp_ref_deg", None) is not None:

@@ -150,7 +150,7 @@ def stage_costs(engine_cycles: int) -> dict:
 
     args = ionspark.cli.build_parser().parse_args(
         ["run", "--scenario", SCENARIO, "--cycles", str(engine_cycles), "--cylinders", "1"])
-    sc, configs = ionspark.lab.config.load(args)
+    sc, configs = ionspark.lab.config.load_run(args)
     roles = ionspark.lab.options.ROLES
     peers = tuple(ionspark.lab.nodes.PEER_NAMES[r] for r in roles if r != "plant")
     nodes = {r: ionspark.lab.nodes.make_node(r, sc, configs, False, None, "vcan0", peers)

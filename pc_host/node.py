@@ -37,8 +37,7 @@ from pc_host.estimators import get_estimator
 from pc_host.loop_state import LoopStates
 from pc_host.stats import DESCRIPTION as LATENCY_METHOD
 from pc_host.stats import LogHistogram, RunningMoments
-from pc_host.thermal_trim import ThermalWindows
-from pc_host.thermal_trim import load as load_trim_calibration
+from pc_host.thermal_trim import ThermalWindows, load_calibration
 from pc_host.truth import burned_from_pressure, ppp_from_pressure
 
 PA_PER_BAR = 1e5
@@ -75,7 +74,7 @@ class HostConfig:
             if not getattr(CONTROLLERS.get(self.controller), "uses_thermal_features", False):
                 raise ValueError(f"host: trim_calibration is for the adaptive controller, "
                                  f"not {self.controller!r}")
-            load_trim_calibration(self.trim_calibration)
+            load_calibration(self.trim_calibration)
         try:
             LoopStates(self.fallback, self.fallback_after_cycles)
         except ValueError as exc:
@@ -111,7 +110,7 @@ class HostNode(NodeBase):
                                  else max(config.buffer_timeout_s, LOCKSTEP_BUFFER_TIMEOUT_S))
         self.asm = BufferAssembler(self.faults, classic=classic, window=self.window)
         self.estimators: dict = {}  # one per cylinder: each keeps its own charge history
-        options = ({"calibration": load_trim_calibration(config.trim_calibration)}
+        options = ({"calibration": load_calibration(config.trim_calibration)}
                    if config.trim_calibration else {})
         self.controller = get_controller(config.controller, config.gain, **options)
         self._report_limits = self._reference_report_limits()

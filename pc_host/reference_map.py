@@ -11,7 +11,7 @@ constant 16 deg costs work away from the anchor (``ionspark study efficiency
 --rpm ...``).
 
 The table is calibrated offline from the plant's MBT search
-(:func:`ionspark.studies.reference_map.calibrate`; ``ionspark study
+(:func:`ionspark.studies.reference_map.reference_map_from_mbt`; ``ionspark study
 reference-map`` prints it) and kept here as data, so the host does not
 import the plant. Lookup is
 bilinear, held constant outside the grid (as the ECU's base map). The

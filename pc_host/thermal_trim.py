@@ -337,7 +337,7 @@ class ReferenceTrim:
 PACKAGE_CALIBRATION = Path(__file__).with_name("data") / "thermal_trim.json"
 
 
-def load(path=None) -> TrimCalibration:
+def load_calibration(path=None) -> TrimCalibration:
     """A calibration file (default: :data:`PACKAGE_CALIBRATION`). Any problem is one
     ``ValueError`` line naming it."""
     import json
@@ -354,4 +354,4 @@ def load(path=None) -> TrimCalibration:
         raise ValueError(f"thermal trim calibration {where}: {why}") from None
 
 
-DEFAULT = load()
+DEFAULT = load_calibration()

@@ -212,10 +212,10 @@ def test_reference_map_lookup_is_bilinear_clamped_and_anchored():
 
 
 def test_reference_map_table_is_the_plants_mbt_ppp():
-    from ionspark.studies.reference_map import calibrate
+    from ionspark.studies.reference_map import reference_map_from_mbt
     from pc_host.reference_map import DEFAULT
 
-    fresh = calibrate(rpm=(1500.0, 4000.0), map_kpa=(55.0,))
+    fresh = reference_map_from_mbt(rpm=(1500.0, 4000.0), map_kpa=(55.0,))
     for rpm, ppp in zip((1500.0, 4000.0), fresh.ppp_deg[0], strict=True):
         assert DEFAULT.lookup(rpm, 55.0) == pytest.approx(ppp, abs=0.01)
 

@@ -91,7 +91,7 @@ def test_every_node_rejects_frames_about_cylinders_the_engine_has_not(tmp_path):
     args = argparse.Namespace(scenario="controller-on", cycles=3, seed=None, pace=None,
                               rpm=None, controller=None, gain=None, cylinders=6,
                               firing_order=None, pressure_cylinders=None)
-    sc, configs = ionspark.lab.config.load(args)
+    sc, configs = ionspark.lab.config.load_run(args)
     for role in ("ecu", "host", "testcell", "recorder"):
         node = ionspark.lab.nodes.make_node(role, sc, configs, False, tmp_path, "vcan0", ())
         node.start(0.0)

@@ -26,7 +26,8 @@ def _points(rng, rows, cols, n=200):
     return pts + [(r, c) for r in rows for c in cols]
 
 
-def test_bilinear_is_scipys_clamped(rng=np.random.default_rng(3)):
+def test_bilinear_is_scipys_clamped():
+    rng = np.random.default_rng(3)
     rows, cols = [30.0, 40.0, 55.0, 100.0], [1000.0, 1500.0, 4000.0]
     table = rng.normal(size=(4, 3)).tolist()
     for r, c in _points(rng, rows, cols):

@@ -13,7 +13,7 @@ from ionspark.cli import study_range as range_cli
 from ionspark.studies import range_study
 from ionspark.studies.range_feasibility import PointPhysics, feasibility, ruled_out
 from ionspark.studies.range_goals import GOAL_NAMES, OK_SHARE_MIN, meets_goals
-from ionspark.studies.range_point import PointTask, run_point_or_report, verdict
+from ionspark.studies.range_point import PointTask, point_verdict, run_point_or_report
 
 ROW_FIELDS = ("rpm", "map_kpa", "ok_share", "false_misfire_share", "ppp_error_deg",
               "sa_sd_deg", "settle_cycles", "ppp_ref_deg", "reference", "meets_goals",
@@ -42,7 +42,7 @@ def test_small_grid_end_to_end(tmp_path, capsys):
         mbt = r["feasibility"]["physics"]["mbt_ppp_deg"]
         assert abs(r["ppp_ref_deg"] - mbt) <= 0.025 + 1e-9  # the DBC's 0.05 deg step
         assert (tmp_path / "runs" / f"{r['rpm']:g}rpm-55kpa" / "cycles.csv").is_file()
-        kind, unexplained = verdict(r["meets_goals"], r["feasibility"], True)
+        kind, unexplained = point_verdict(r["meets_goals"], r["feasibility"], True)
         assert (r["verdict"], r["unexplained_goals"]) == (kind, unexplained)
     assert res["rows"][0]["ppp_ref_deg"] != res["rows"][1]["ppp_ref_deg"]
     assert (tmp_path / "figs" / "operating_range.png").read_bytes()[:4] == b"\x89PNG"
@@ -89,7 +89,7 @@ def test_a_point_that_cannot_run_is_named_not_dropped(tmp_path, capsys):
            "counts": {"meets": 0, "infeasible": 0, "defect": 0, "incomplete": 1},
            "defects": [{"rpm": 1500.0, "map_kpa": 55.0, "verdict": "incomplete",
                         "goals": list(GOAL_NAMES), "incomplete": row["incomplete"]}]}
-    range_cli.print_table(res)
+    range_cli._print_table(res)
     range_cli.report_defects(res)
     out, err = capsys.readouterr()
     assert "incomplete" in out
@@ -129,11 +129,11 @@ def test_rules_fire_on_their_own_physics_only():
 def test_verdict_calls_an_unexplained_miss_a_defect():
     pf = feasibility(_physics(postflame_weak_probability=0.3))
     fine = dict.fromkeys(GOAL_NAMES, True)
-    assert verdict(fine, pf, True) == ("meets", [])
-    assert verdict({**fine, "ok_share": False}, pf, True) == ("infeasible", [])
-    assert verdict({**fine, "ok_share": False, "sa_sd_deg": False}, pf, True) == (
+    assert point_verdict(fine, pf, True) == ("meets", [])
+    assert point_verdict({**fine, "ok_share": False}, pf, True) == ("infeasible", [])
+    assert point_verdict({**fine, "ok_share": False, "sa_sd_deg": False}, pf, True) == (
         "defect", ["sa_sd_deg"])
-    assert verdict(fine, pf, False)[0] == "incomplete"
+    assert point_verdict(fine, pf, False)[0] == "incomplete"
 
 
 def test_goals_at_their_bounds_and_without_a_figure():

@@ -215,12 +215,12 @@ def test_a_trim_file_is_for_the_adaptive_controller_and_fits_the_dbc(tmp_path):
 
 
 def test_a_calibration_file_nested_too_deep_is_one_line(tmp_path):
-    from pc_host.thermal_trim import load
+    from pc_host.thermal_trim import load_calibration
 
     path = tmp_path / "deep.json"
     path.write_text("[" * 100_000)
     with pytest.raises(ValueError, match="nested too deep"):
-        load(path)
+        load_calibration(path)
 
 
 def test_the_reference_used_goes_on_the_bus_and_into_the_log(tmp_path):

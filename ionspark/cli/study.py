@@ -200,9 +200,9 @@ def _do_base_map(args: argparse.Namespace):
 
 
 def _do_reference_map(args: argparse.Namespace):
-    from ionspark.studies.reference_map import calibrate
+    from ionspark.studies.reference_map import reference_map_from_mbt
 
-    table = calibrate(preset=args.preset)
+    table = reference_map_from_mbt(preset=args.preset)
     if not args.json:
         print("#: PPP at MBT, deg ATDC, " + args.preset + " preset without cycle-to-cycle "
               "variation (rows: MAP_KPA)")

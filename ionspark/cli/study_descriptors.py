@@ -21,7 +21,7 @@ from ionspark.studies.settings import (
 )
 
 
-def print_table(res: dict) -> None:
+def _print_table(res: dict) -> None:
     n = res["nominal_mbt"]
     print(f"optimal spark study, Table 3 nominal at {res['rpm']:g} rpm, {res['map_kpa']:g} kPa: "
           f"MBT {-n['theta_ig_deg']:.2f} deg BTDC, PPP {n['ppp_deg']:.2f}, "
@@ -61,7 +61,8 @@ def print_table(res: dict) -> None:
 
 
 def _do_descriptors(args: argparse.Namespace):
-    from ionspark.studies.optimal_spark import default_jobs, descriptors_study
+    from ionspark.studies.optimal_spark import descriptors_study
+    from ionspark.studies.pool import default_jobs
 
     if args.points > MAX_POINTS:
         raise UsageError(f"--points must be at most {MAX_POINTS}, got {args.points}")
@@ -91,7 +92,7 @@ def _do_descriptors(args: argparse.Namespace):
     if not args.quiet:
         print(f"study descriptors: done in {time.monotonic() - t0:.1f} s", file=sys.stderr)
     if not args.json:
-        print_table(res)
+        _print_table(res)
     return res
 
 

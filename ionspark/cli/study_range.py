@@ -35,7 +35,7 @@ def _se(x) -> str:
     return "   -" if x is None else f"{x:4.2f}"
 
 
-def print_table(res: dict) -> None:
+def _print_table(res: dict) -> None:
     p = res["protocol"]
     print(f"range study: {len(res['rows'])} points, {p['cycles']} cycles each, loop on at "
           f"cycle {p['loop_on_cycle']} from the base map {p['base_offset_deg']:+g} deg, "
@@ -108,7 +108,8 @@ def report_defects(res: dict) -> None:
 
 
 def _do_range(args: argparse.Namespace):
-    from ionspark.studies.range_study import default_jobs, range_study
+    from ionspark.studies.pool import default_jobs
+    from ionspark.studies.range_study import range_study
 
     cfg = RangeConfig(
         rpm=args.rpm or RPM_GRID, map_kpa=args.map or MAP_GRID_KPA,
@@ -138,7 +139,7 @@ def _do_range(args: argparse.Namespace):
     if args.markdown:
         print_markdown(res)
     elif not args.json:
-        print_table(res)
+        _print_table(res)
     return res
 
 

@@ -22,7 +22,7 @@ def section_types() -> dict:
     return {"plant": PlantNodeConfig, "ecu": EcuConfig, "host": HostConfig}
 
 
-def load(args: RunOptions):
+def load_run(args: RunOptions):
     """The scenario with the command line's overrides, as validated node configs."""
     from ionspark.scenario import ScenarioError, load_scenario, states_after_steps
 

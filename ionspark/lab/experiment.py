@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ionspark.lab.buses import _describe, bus_config, check_bus_capacity, open_bus
-from ionspark.lab.config import load
+from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.options import RunOptions
 from ionspark.lab.spawn import default_spawn
@@ -23,7 +23,7 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
     (:func:`incomplete_reason` says what is missing when not). Raises
     :class:`LaunchError` for a run that cannot start (bad scenario, bus, options)."""
     args = opts
-    sc, configs = load(args)
+    sc, configs = load_run(args)
     out_dir = Path(args.out or Path("out") / sc.name).absolute()
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("summary.json", "cycles.csv", "can.log"):

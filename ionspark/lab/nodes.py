@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from ionspark.lab.buses import DEFAULT_CHANNEL, bus_config, check_bus_capacity, open_bus
-from ionspark.lab.config import load
+from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.options import ROLES, RunOptions
 
@@ -70,7 +70,7 @@ def run_node(role: str, args: RunOptions) -> dict:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    sc, configs = load(args)
+    sc, configs = load_run(args)
     out_dir = Path(args.out) if args.out else None
     if out_dir:
         out_dir.mkdir(parents=True, exist_ok=True)

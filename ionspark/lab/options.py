@@ -2,7 +2,7 @@
 
 The one place these settings and their defaults are written. The command line
 (``ionspark run``, ``ionspark plant`` ...) fills a :class:`RunOptions` from its
-flags, the Python API (:func:`ionspark.run_experiment`) from keywords, and a node
+flags, the Python API (``ionspark.run_experiment``) from keywords, and a node
 started as its own process gets them back as flags (:func:`ionspark.lab.spawn.node_argv`).
 ``None`` means "the scenario's value" (or the interface's default).
 """

@@ -32,7 +32,7 @@ NODE_FILES = ("{}.json", "{}.stderr")
 
 def default_spawn(interface: str = "socketcan") -> str:
     """Processes (forked where the OS can) on an interface many processes can open,
-    else threads sharing one connection through a :class:`Gateway`."""
+    else threads sharing one connection through a :class:`~ionspark.lab.gateway.Gateway`."""
     if interface not in SHARED_INTERFACES:
         return "threads"
     return "fork" if hasattr(os, "fork") else "exec"
@@ -57,7 +57,7 @@ class ForkedNode:
     :func:`~ionspark.lab.nodes.run_node` as the command, without exec'ing a new interpreter
     that imports numpy, scipy, numba and cantools again (seconds per node on a
     PC, over a minute in an emulated guest). The subset of
-    :class:`subprocess.Popen` that :func:`run_processes` uses."""
+    :class:`subprocess.Popen` that :func:`~ionspark.lab.supervise.run_processes` uses."""
 
     def __init__(self, role: str, opts: RunOptions, argv: list[str], log: Path):
         self.args = argv  # the equivalent command, for messages

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ionspark.lab.buses import bus_config, open_bus
-from ionspark.lab.config import load
+from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.nodes import warm_up_nodes
 from ionspark.lab.options import RESTARTABLE, ROLES, RunOptions
@@ -212,7 +212,7 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     policy = policy_of(args)
     _clean_outputs(out_dir)
     if spawn == "fork":
-        warm_up_nodes(sc, configs if configs is not None else load(args)[1], args.classic)
+        warm_up_nodes(sc, configs if configs is not None else load_run(args)[1], args.classic)
     failure = None
     bar = Progress(sc.cycles * sc.sections["plant"].cylinders, progress)
     done = 0

@@ -9,14 +9,13 @@ deterministic and are assembled in task order, never in completion order.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 
 import numpy as np
 
+from ionspark.studies.pool import run_in_order
 from ionspark.studies.settings import (
     DEFAULT_POINTS,
     MAX_CCV_ORDER,
@@ -41,7 +40,7 @@ class Task:
         return " ".join((self.kind, *args))
 
 
-def tasks(points: int, ccv_order: int = osa.CCV_QUADRATURE_ORDER) -> list[Task]:
+def descriptor_tasks(points: int, ccv_order: int = osa.CCV_QUADRATURE_ORDER) -> list[Task]:
     """Every task of the study, in the order the result is assembled (the
     slowest, the CCV quadratures, first so that the pool ends together)."""
     out = [Task("ccv", (case, ccv_order)) for case in CCV_CASES]
@@ -135,33 +134,17 @@ def run_task(task: Task) -> dict:
 
 
 # ------------------------------------------------------------------ running them
-def default_jobs() -> int:
-    return os.cpu_count() or 1
-
-
-def run_tasks(todo: list[Task], jobs: int,
+def run_descriptor_tasks(todo: list[Task], jobs: int,
               progress: Callable[[str], None] | None = None) -> list[dict]:
     """Results of ``todo`` in its order, on ``jobs`` processes (1: in this one)."""
-    results: list[dict | None] = [None] * len(todo)
     t0 = time.monotonic()
 
-    def done(i: int, n_done: int) -> None:
+    def done(i: int, n_done: int, _result: dict) -> None:
         if progress:
             progress(f"  [{n_done}/{len(todo)}] {todo[i].describe()} "
                      f"({time.monotonic() - t0:.1f} s)")
 
-    if jobs <= 1:
-        for i, task in enumerate(todo):
-            results[i] = run_task(task)
-            done(i, i + 1)
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(run_task, task): i for i, task in enumerate(todo)}
-            for n, fut in enumerate(as_completed(futures), 1):
-                i = futures[fut]
-                results[i] = fut.result()
-                done(i, n)
-    return results  # type: ignore[return-value]
+    return run_in_order(run_task, todo, jobs, done)
 
 
 # ------------------------------------------------------------------ the result
@@ -213,8 +196,8 @@ def descriptors_study(points: int = DEFAULT_POINTS, jobs: int = 1,
     if not MIN_CCV_ORDER <= ccv_order <= MAX_CCV_ORDER:
         raise ValueError(f"ccv_order must be within {MIN_CCV_ORDER}..{MAX_CCV_ORDER}, "
                          f"got {ccv_order}")
-    todo = tasks(points, ccv_order)
-    results = run_tasks(todo, jobs, progress)
+    todo = descriptor_tasks(points, ccv_order)
+    results = run_descriptor_tasks(todo, jobs, progress)
     by_kind: dict[str, list[dict]] = {}
     for task, res in zip(todo, results, strict=True):
         by_kind.setdefault(task.kind, []).append(res)

@@ -173,7 +173,7 @@ def worst(per_cylinder: dict[str, dict]) -> dict:
     return out
 
 
-def verdict(meets: dict[str, bool], note: dict, complete: bool) -> tuple[str, list[str]]:
+def point_verdict(meets: dict[str, bool], note: dict, complete: bool) -> tuple[str, list[str]]:
     """(``meets``, ``infeasible``, ``defect`` or ``incomplete``, the goals missed that
     the physics does not explain). A miss with no rule against it is a defect."""
     if not complete:
@@ -209,7 +209,7 @@ def run_point(task: PointTask) -> dict:
     head = worst(per_cyl) if per_cyl else {
         k: None for k in (*GOAL_NAMES, "ppp_error_se_deg", "settle_cycles")}
     meets = meets_goals(head)
-    kind, unexplained = verdict(meets, note, complete)
+    kind, unexplained = point_verdict(meets, note, complete)
     return {
         "rpm": task.rpm, "map_kpa": task.map_kpa,
         **head,

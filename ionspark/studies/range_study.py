@@ -20,24 +20,20 @@ import os
 import tempfile
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from ionspark.studies.pool import run_in_order
 from ionspark.studies.range_goals import GOAL_TEXT
 from ionspark.studies.range_point import PointTask, run_point_or_report
 from ionspark.studies.settings import RangeConfig, RangeStudyError
-
-
-def default_jobs() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
-        else (os.cpu_count() or 1)
 
 
 def point_dir(top: Path, rpm: float, map_kpa: float) -> Path:
     return top / f"{rpm:g}rpm-{map_kpa:g}kpa"
 
 
-def tasks(cfg: RangeConfig, top: Path) -> list[PointTask]:
+def point_tasks(cfg: RangeConfig, top: Path) -> list[PointTask]:
     return [PointTask(rpm=r, map_kpa=m, cycles=cfg.cycles, loop_on_cycle=cfg.loop_on_cycle,
                       base_offset_deg=cfg.base_offset_deg, seed=cfg.seed,
                       cylinders=cfg.cylinders, out_dir=str(point_dir(top, r, m)),
@@ -83,28 +79,16 @@ def progress_line(done: int, total: int, elapsed_s: float, row: dict) -> str:
             f"({row['rpm']:g} rpm {row['map_kpa']:g} kPa: {row['verdict']})")
 
 
-def run_tasks(todo: list[PointTask], jobs: int,
+def run_points(todo: list[PointTask], jobs: int,
               progress: Callable[[str], None] | None = None) -> list[dict]:
     """Rows of ``todo`` in its order, on ``jobs`` processes (1: in this one)."""
-    rows: list[dict | None] = [None] * len(todo)
     t0 = time.monotonic()
 
-    def done(i: int, n: int) -> None:
+    def done(_i: int, n: int, row: dict) -> None:
         if progress:
-            progress(progress_line(n, len(todo), time.monotonic() - t0, rows[i]))
+            progress(progress_line(n, len(todo), time.monotonic() - t0, row))
 
-    if jobs <= 1 or len(todo) == 1:
-        for i, task in enumerate(todo):
-            rows[i] = run_point_or_report(task)
-            done(i, i + 1)
-    else:
-        with _pool(min(jobs, len(todo))) as pool:
-            futures = {pool.submit(run_point_or_report, task): i for i, task in enumerate(todo)}
-            for n, fut in enumerate(as_completed(futures), 1):
-                i = futures[fut]
-                rows[i] = fut.result()
-                done(i, n)
-    return rows  # type: ignore[return-value]
+    return run_in_order(run_point_or_report, todo, jobs, done, pool=_pool)
 
 
 def range_study(cfg: RangeConfig, jobs: int = 1, out: str | Path | None = None,
@@ -117,9 +101,9 @@ def range_study(cfg: RangeConfig, jobs: int = 1, out: str | Path | None = None,
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="ionspark-range-") as scratch:
         top = Path(out).absolute() if out is not None else Path(scratch)
-        todo = tasks(cfg, top)
+        todo = point_tasks(cfg, top)
         warm_up(todo[0])
-        rows = run_tasks(todo, jobs, progress)
+        rows = run_points(todo, jobs, progress)
     if out is not None:  # the recordings are kept
         for r, t in zip(rows, todo, strict=True):
             r["out_dir"] = t.out_dir

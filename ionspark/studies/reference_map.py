@@ -14,7 +14,7 @@ import numpy as np
 from pc_host.reference_map import MAP_KPA, RPM, ReferenceMap
 
 
-def calibrate(rpm: Sequence[float] = RPM, map_kpa: Sequence[float] = MAP_KPA,
+def reference_map_from_mbt(rpm: Sequence[float] = RPM, map_kpa: Sequence[float] = MAP_KPA,
               preset: str = "saab") -> ReferenceMap:
     """Offline: the PPP at MBT (plant.engine.mbt, no CCV) on a speed-load grid."""
     from plant.engine import EngineConfig, mbt

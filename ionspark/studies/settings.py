@@ -100,9 +100,9 @@ class RangeConfig:
         """Build the first point's scenario: the nodes' settings (cylinders, detune)
         are refused here, before any run, in the nodes' own words."""
         from ionspark.studies.range_point import build_scenario
-        from ionspark.studies.range_study import tasks
+        from ionspark.studies.range_study import point_tasks
 
-        task = tasks(self, Path("."))[0]
+        task = point_tasks(self, Path("."))[0]
         try:
             build_scenario(task)
         except ValueError as exc:  # a ScenarioError, or the plant's own

@@ -97,7 +97,7 @@ def collect(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
             "cycles": cycles, "warmup": warmup, "repeats": repeats}
 
 
-def fit(data: dict) -> dict:
+def fit_trim(data: dict) -> dict:
     """The trim point from :func:`collect`'s runs: least squares through the
     origin (the nominal engine gets no trim), the scatter ratio ``noise_cycles``
     from the repeats, and a leave-one-engine-out residual; where that is no
@@ -133,10 +133,10 @@ def fit(data: dict) -> dict:
             "warmup": data["warmup"], "repeats": repeats, "engines": len(groups)}
 
 
-def calibrate(**kwargs) -> dict:
+def calibrate_trim_point(**kwargs) -> dict:
     """The trim point at one operating point, and its data (:func:`collect`'s
-    arguments; :func:`fit`'s result)."""
-    return fit(collect(**kwargs))
+    arguments; :func:`fit_trim`'s result)."""
+    return fit_trim(collect(**kwargs))
 
 
 def _rounded(x) -> tuple[float, ...]:
@@ -144,11 +144,11 @@ def _rounded(x) -> tuple[float, ...]:
 
 
 def _calibrate_at(point: tuple[float, float]) -> dict:
-    return calibrate(rpm=point[0], map_kpa=point[1])
+    return calibrate_trim_point(rpm=point[0], map_kpa=point[1])
 
 
 def calibrate_trim_map(rpm=TRIM_MAP_RPM, map_kpa=TRIM_MAP_KPA, jobs: int = 2, progress=None):
-    """:func:`calibrate` at every speed x load point, on a process pool;
+    """:func:`calibrate_trim_point` at every speed x load point, on a process pool;
     returns the calibration record and the per-point results."""
     from concurrent.futures import ProcessPoolExecutor
 

@@ -1,0 +1,76 @@
+"""What keeps the tree readable: one meaning per public name, and docstring references
+that point at something."""
+
+import ast
+import importlib
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("dbc", "plant", "ecu", "pc_host", "ionspark")
+#: Names that are an interface every module of a kind has (the command line's groups).
+CONVENTIONS = {"add_subparser", "add_kind"}
+
+
+def _modules():
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            name = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+            yield name.removesuffix(".__init__"), path
+
+
+def test_no_public_name_is_defined_twice():
+    """Two public functions or classes of one name in two modules (zero_phase_lp,
+    calibrate_map, Cycle, register ...) make a reader guess which one a call means."""
+    where: dict[str, list[str]] = {}
+    for module, path in _modules():
+        for node in ast.parse(path.read_text()).body:
+            if (isinstance(node, (ast.FunctionDef, ast.ClassDef))
+                    and not node.name.startswith("_") and node.name not in CONVENTIONS):
+                where.setdefault(node.name, []).append(module)
+    twice = {name: mods for name, mods in where.items() if len(mods) > 1}
+    assert twice == {}
+
+
+def _resolves(module: str, ref: str) -> bool:
+    parts = ref.split(".")
+    here = importlib.import_module(module)
+    if hasattr(here, parts[0]):  # a name of this module (or one it imports)
+        obj = here
+        try:
+            for part in parts:
+                obj = getattr(obj, part)
+        except AttributeError:
+            return False
+        return True
+    for k in range(len(parts), 0, -1):  # the longest importable prefix, then attributes
+        try:
+            obj = importlib.import_module(".".join(parts[:k]))
+        except ImportError:
+            continue
+        try:
+            for part in parts[k:]:
+                obj = getattr(obj, part)
+        except AttributeError:
+            return False
+        return True
+    return False
+
+
+def test_docstring_references_resolve():
+    """``:func:`x```, ``:class:`x``` ... in a docstring name something that exists (a
+    renamed or moved function leaves none behind, as ``run_node`` once did)."""
+    broken = []
+    for module, path in _modules():
+        if module.endswith("__main__"):
+            continue
+        # a bare :meth: or an :attr: is the enclosing class's (or an instance's):
+        # those are not checked
+        for m in re.finditer(r":(func|mod|class|data|meth|exc):`~?([\w.]+)`",
+                             path.read_text()):
+            kind, ref = m.groups()
+            if kind == "meth" and "." not in ref:
+                continue
+            if not _resolves(module, ref):
+                broken.append(f"{path.relative_to(ROOT)}: {ref}")
+    assert broken == []
