@@ -120,11 +120,3 @@ def run_fuzzer(bus: can.BusABC, fuzzer: FrameFuzzer, rate_per_s: float,
     return log
 
 
-def start_fuzzer(bus: can.BusABC, fuzzer: FrameFuzzer, rate_per_s: float,
-                 log: FuzzLog | None = None) -> tuple[threading.Thread, threading.Event, FuzzLog]:
-    """:func:`run_fuzzer` in a daemon thread; set the returned event to stop it."""
-    stop, log = threading.Event(), log if log is not None else FuzzLog()
-    t = threading.Thread(target=run_fuzzer, args=(bus, fuzzer, rate_per_s, stop, log),
-                         name="fuzzer", daemon=True)
-    t.start()
-    return t, stop, log

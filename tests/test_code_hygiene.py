@@ -74,3 +74,26 @@ def test_docstring_references_resolve():
             if not _resolves(module, ref):
                 broken.append(f"{path.relative_to(ROOT)}: {ref}")
     assert broken == []
+
+
+def test_every_public_function_has_a_caller():
+    """A public function or class no code, test, benchmark or page names is dead
+    (corrected_pressure, model_from, has_fresh_correction, start_fuzzer were):
+    decorated ones are registered, so used."""
+    import subprocess
+
+    listed = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+                            cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    from collections import Counter
+
+    words = Counter(w for f in listed
+                    if f.endswith((".py", ".md", ".toml", ".yaml")) and (ROOT / f).is_file()
+                    for w in re.findall(r"\w+", (ROOT / f).read_text(errors="replace")))
+    dead = []
+    for module, path in _modules():
+        for node in ast.parse(path.read_text()).body:
+            if (isinstance(node, (ast.FunctionDef, ast.ClassDef))
+                    and not node.name.startswith("_") and not node.decorator_list
+                    and words[node.name] <= 1):  # its own definition only
+                dead.append(f"{module}.{node.name}")
+    assert dead == []
