@@ -30,7 +30,7 @@ timed). Timed, interleaved round by round, median over the rounds:
 Numba compile time is excluded (warm-up first); threads are limited to one.
 Figures are medians in wall time and in this thread's CPU time (the speed-ups
 use CPU time), with the range of the CPU time over the rounds. The goal line
-checks issue #4's goal for ``kullback``: <= 5 us per estimate in a batch
+checks the goal for ``kullback``: <= 5 us per estimate in a batch
 (``batch_kullback``, CPU time). The last line is a JSON object with the
 figures.
 """
@@ -59,7 +59,7 @@ from plant.measurement import adc_scales_from_dbc, measure_cycle  # noqa: E402
 TH = np.asarray(DAQ_THETA_DEG, dtype=float)
 RPM = 2300.0
 LSQ_EVERY = 4
-GOAL_US = 5.0  # issue #4: kullback, us per estimate in a batch
+GOAL_US = 5.0  # kullback, us per estimate in a batch: 1 % of a cycle at 6000 rpm
 
 
 def make_buffers(n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -143,7 +143,7 @@ def main() -> None:
         span = f"{min(cpu[k]):.2f}-{max(cpu[k]):.2f}"
         print(f"{k:20s} {us[k]:12.2f} {us_cpu[k]:11.2f} {span:>19s} {base / us_cpu[k]:13.1f}x")
     goal_met = us_cpu["batch_kullback"] <= GOAL_US
-    print(f"goal (issue #4): kullback <= {GOAL_US:g} us per estimate in a batch: "
+    print(f"goal: kullback <= {GOAL_US:g} us per estimate in a batch: "
           f"{us_cpu['batch_kullback']:.2f} us CPU ({min(cpu['batch_kullback']):.2f}-"
           f"{max(cpu['batch_kullback']):.2f}; {us['batch_kullback']:.2f} wall) -> "
           f"{'met' if goal_met else 'NOT met'}; batch estimates identical to per-cycle: {same}")

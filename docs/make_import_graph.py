@@ -64,8 +64,9 @@ def main(path: Path = ROOT / "docs" / "figures" / "import_graph.png") -> Path:
     for (a, b), n in count.items():
         (x0, y0), (x1, y1) = pos[a], pos[b]
         ax.annotate("", xy=(x1, y1 + 0.05), xytext=(x0, y0 - 0.05),
-                    arrowprops={"arrowstyle": "->", "color": "0.45", "lw": 0.6 + 0.25 * n ** 0.5,
-                                "shrinkA": 4, "shrinkB": 4, "connectionstyle": "arc3,rad=0.08"})
+                    arrowprops={"arrowstyle": "->", "color": "0.45",
+                                "lw": 0.6 + 0.25 * n ** 0.5, "shrinkA": 4, "shrinkB": 4,
+                                "connectionstyle": "arc3,rad=0.08"})
         ax.text(0.5 * (x0 + x1) + 0.01, 0.5 * (y0 + y1), str(n), fontsize=7, color="0.3")
     colours = ("#f4d03f", "#aed6f1", "#abebc6", "#f5b7b1")
     for box, (x, y) in pos.items():
@@ -79,7 +80,8 @@ def main(path: Path = ROOT / "docs" / "figures" / "import_graph.png") -> Path:
     ax.set_ylim(-0.12, 1.1)
     ax.axis("off")
     ax.set_title("ionspark's imports, by layer (arrow: imports; number: module edges). "
-                 "Between layers arrows only point down; none joins plant, ecu and pc_host.", fontsize=10)
+                 "Between layers arrows only point down; none joins plant, ecu and pc_host.",
+                 fontsize=10)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     return path

@@ -1,8 +1,9 @@
-"""Typical ion-current buffers at 1500 and 6000 rpm, before and after the
-high-speed fix (docs/high-speed.md): ``python docs/make_ion_buffers_figure.py``.
+"""Typical ion-current buffers at 1500 and 6000 rpm, and at 6000 rpm with the burn
+model's speed hump extrapolated (docs/high-speed.md):
+``python docs/make_ion_buffers_figure.py``.
 
 Rows: 1500 rpm; 6000 rpm with the burn model's speed hump extrapolated past
-the thesis's 3500 rpm (what the plant did before); 6000 rpm as it is now.
+the thesis's 3500 rpm (the variant high-speed.md compares with); 6000 rpm.
 Each at 55 kPa and that engine's MBT spark, four consecutive cycles with
 cycle-to-cycle variation, through the DAQ and the DBC's ADC as the host
 receives them (with the ion-sense offset). Shaded: the ignition window the
@@ -37,8 +38,8 @@ CYCLES = 4
 def engines():
     saab = EngineConfig.from_preset("saab")
     old = replace(saab, burn=replace(saab.burn, speed_data_max_rpm=1e9))  # the hump extrapolated
-    return [("1500 rpm", saab, 1500.0), ("6000 rpm, before", old,
-                                          6000.0), ("6000 rpm, now", saab, 6000.0)]
+    return [("1500 rpm", saab, 1500.0), ("6000 rpm, hump extrapolated", old,
+                                          6000.0), ("6000 rpm", saab, 6000.0)]
 
 
 def main(out: Path = OUT) -> Path:
@@ -79,7 +80,7 @@ def main(out: Path = OUT) -> Path:
     for ax in axes[-1]:
         ax.set_xlabel("crank angle (deg ATDC)")
     fig.suptitle("Typical ion-current buffers at 55 kPa and MBT spark, as the host receives them; "
-                 "before: the burn model's speed hump extrapolated past 3500 rpm", fontsize=10)
+                 "middle row: the burn model's speed hump extrapolated past 3500 rpm", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=90)

@@ -23,7 +23,7 @@ from plant.sensors import PressureSensorParams, leakage_drift_pa
 from plant.traces import PressureTrace, TraceError, read_trace, select_cycles
 
 CFG = EngineConfig.from_preset("table3")
-# Round-trip tolerances (issue 5): burn angles 0.5 deg, MFB50 0.3 deg
+# Round-trip tolerances: burn angles 0.5 deg, MFB50 0.3 deg
 TOL_BURN_DEG = 0.5
 TOL_MFB50_DEG = 0.3
 

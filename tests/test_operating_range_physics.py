@@ -1,4 +1,4 @@
-"""The engine and the estimator across the operating range (issue 10, part 1).
+"""The engine and the estimator across the operating range (the speeds and loads the model covers).
 
 The loop used to stay open above ~5000 rpm: the burn model's speed trend was
 extrapolated beyond the thesis's measured 1000-3500 rpm, so MBT fell to ~19

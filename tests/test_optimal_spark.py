@@ -47,7 +47,7 @@ def test_spark_at_mbt_moves_with_the_rapid_burn_while_ppp_stays():
 def test_theta45_moves_least_when_the_burn_angles_are_correlated():
     """Table 4 row 4 (eq. 8): theta45 1.0 deg, theta50 3.0, PPP 15, theta_ig 50.
     Ours: theta45 the smallest and about a third of theta50, as the thesis says;
-    our PPP range (~4.5 deg) is a third of the thesis's 15 (README)."""
+    our PPP range (~4.5 deg) is a third of the thesis's 15 (docs/publ7-optimal-spark.md)."""
     r = osa.descriptor_ranges(osa.parameter_series("dtd_dtb", np.linspace(10.0, 40.0, 5)))
     assert r["mfb45_range_deg"] < 2.0
     assert r["mfb45_range_deg"] < min(r["mfb50_range_deg"], r["ppp_range_deg"],

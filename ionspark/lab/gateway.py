@@ -112,7 +112,7 @@ def one_cpu(enabled: bool = True):
     The node threads share one GIL, so two cores never run them at once; what
     the second core adds is the threads migrating between cores, which moves
     every shared object's cache lines (reference counts) back and forth. Pinned,
-    the same lockstep loop runs ~1.4x faster on this project's 2-core machine.
+    the same lockstep loop runs ~1.4x faster on a 2-core PC.
     Only lockstep is pinned: in real time the scheduler must stay free to move
     the loop off a core another process has taken."""
     get = getattr(os, "sched_getaffinity", None)

@@ -2,7 +2,7 @@
 summary.json and in one line.
 
 A run that could not do its job says so even when nothing crashed
-(DESIGN.md, "Off the happy path"): when the controller was on but fewer than
+: when the controller was on but fewer than
 half of a cylinder's last estimates were usable, its loop did not close (the
 PI-like law of Publ. 5 eq. 4 held its correction and the ECU ran its map plus
 that held correction); and when the host fell back to pressure feedback on

@@ -1,4 +1,4 @@
-"""The goals of the closed loop at every operating point (issue 10, part 2).
+"""The goals of the closed loop at every operating point (what ``ionspark study range`` checks).
 
 Over the last 100 cycles with the controller on, per cylinder:
 
