@@ -1,0 +1,56 @@
+"""The Python API of ionspark: what ``ionspark run``, ``cycle``, ``estimate`` and
+``study`` do, as functions that return their results.
+
+Import it from the top of the package (``import ionspark``; the names are loaded on
+first use, so ``import ionspark`` itself loads no numerics)::
+
+    import ionspark
+
+    r = ionspark.run_experiment("controller-on", cycles=120, seed=1, out="out/demo")
+    print(r.summary["loop_health"], r.cycles["ppp_est_deg"][-5:])
+
+    c = ionspark.simulate_cycle(25.0, rpm=1500, map_kpa=55, seed=1)
+    e = ionspark.estimate(c.ion_current_ua, spark_advance_deg=25.0, rpm=1500)
+    print(e.status, e.ppp_deg, "true", c.ppp_deg)
+
+* :func:`run_experiment` -> :class:`Result`; :class:`IncompleteRun`,
+  :class:`LoopWarning`, :func:`available_scenarios`.
+* :func:`simulate_cycle` -> :class:`SimulatedCycle`; :func:`estimate`,
+  :func:`available_estimators`.
+* :func:`study_efficiency`, :func:`study_range`, :func:`study_descriptors`.
+
+Errors a user can cause are ``ValueError``s with a one-line message
+(:class:`LaunchError`, :class:`ScenarioError`, the plant's range checks), and an
+unknown keyword a ``TypeError`` naming it.
+"""
+
+from __future__ import annotations
+
+from ionspark.api.engine import SimulatedCycle, available_estimators, estimate, simulate_cycle
+from ionspark.api.experiment import (
+    IncompleteRun,
+    LoopWarning,
+    Result,
+    available_scenarios,
+    run_experiment,
+)
+from ionspark.api.studies import study_descriptors, study_efficiency, study_range
+from ionspark.lab.errors import LaunchError
+from ionspark.scenario import ScenarioError
+
+__all__ = [
+    "IncompleteRun",
+    "LaunchError",
+    "LoopWarning",
+    "Result",
+    "ScenarioError",
+    "SimulatedCycle",
+    "available_estimators",
+    "available_scenarios",
+    "estimate",
+    "run_experiment",
+    "simulate_cycle",
+    "study_descriptors",
+    "study_efficiency",
+    "study_range",
+]
