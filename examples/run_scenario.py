@@ -19,7 +19,7 @@ import ionspark  # noqa: E402
 def main() -> None:
     p = argparse.ArgumentParser(description="Run a scenario and plot PPP and spark advance.")
     p.add_argument("--scenario", default="square-wave",
-                   help=f"one of {', '.join(ionspark.available_scenarios())}, or a .toml file")
+                   help=f"one of {', '.join(ionspark.scenario_names())}, or a .toml file")
     p.add_argument("--cycles", type=int, default=150, help="engine cycles (default 150)")
     p.add_argument("--out", default="out/example", help="output directory")
     args = p.parse_args()

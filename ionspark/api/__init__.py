@@ -14,9 +14,9 @@ first use, so ``import ionspark`` itself loads no numerics)::
     print(e.status, e.ppp_deg, "true", c.ppp_deg)
 
 * :func:`run_experiment` -> :class:`Result`; :class:`IncompleteRun`,
-  :class:`LoopWarning`, :func:`available_scenarios`.
+  :class:`LoopWarning`, :func:`scenario_names`.
 * :func:`simulate_cycle` -> :class:`SimulatedCycle`; :func:`estimate`,
-  :func:`available_estimators`.
+  :func:`estimator_names`.
 * :func:`study_efficiency`, :func:`study_range`, :func:`study_descriptors`.
 
 Errors a user can cause are ``ValueError``s with a one-line message
@@ -26,13 +26,13 @@ unknown keyword a ``TypeError`` naming it.
 
 from __future__ import annotations
 
-from ionspark.api.engine import SimulatedCycle, available_estimators, estimate, simulate_cycle
+from ionspark.api.engine import SimulatedCycle, estimate, estimator_names, simulate_cycle
 from ionspark.api.experiment import (
     IncompleteRun,
     LoopWarning,
     Result,
-    available_scenarios,
     run_experiment,
+    scenario_names,
 )
 from ionspark.api.studies import study_descriptors, study_efficiency, study_range
 from ionspark.lab.errors import LaunchError
@@ -45,10 +45,10 @@ __all__ = [
     "Result",
     "ScenarioError",
     "SimulatedCycle",
-    "available_estimators",
-    "available_scenarios",
     "estimate",
+    "estimator_names",
     "run_experiment",
+    "scenario_names",
     "simulate_cycle",
     "study_descriptors",
     "study_efficiency",

@@ -162,7 +162,7 @@ def simulate_cycle(spark_advance_deg: float | None, *, rpm: float = 1500.0,
                           trace=cycle.trace, channels=channels)
 
 
-def available_estimators() -> tuple[str, ...]:
+def estimator_names() -> tuple[str, ...]:
     """The host's PPP estimators by name (``method`` of :func:`estimate`).
 
     Returns
@@ -170,9 +170,9 @@ def available_estimators() -> tuple[str, ...]:
     tuple of str
         E.g. ``("kullback-raw", "kullback", "lsq2", "lsq3")``.
     """
-    from pc_host.estimators import available_estimators as names
+    from pc_host.estimators import available_estimators
 
-    return names()
+    return available_estimators()
 
 
 def estimate(ion_current_ua, *, spark_advance_deg, rpm, theta_deg=None,
@@ -194,7 +194,7 @@ def estimate(ion_current_ua, *, spark_advance_deg, rpm, theta_deg=None,
         Crank angle of each sample, deg ATDC, evenly spaced; default the DAQ's 128
         angles -33 ... 94 (:attr:`SimulatedCycle.theta_deg`).
     method : str, default "kullback"
-        The estimator (:func:`available_estimators`).
+        The estimator (:func:`estimator_names`).
     **options
         The estimator's settings (:class:`pc_host.estimators.Estimator`), e.g.
         ``expected_charge_uadeg``, ``fit_min``, ``misfire_frac``.

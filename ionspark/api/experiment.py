@@ -98,7 +98,7 @@ class Result:
                 for k, v in read_cycles(self.cycles_csv).items()}
 
 
-def available_scenarios() -> list[str]:
+def scenario_names() -> list[str]:
     """The names of the shipped scenarios (``ionspark/scenarios/*.toml``).
 
     Returns
@@ -119,7 +119,7 @@ def run_experiment(scenario: str | PathLike[str] | None = DEFAULT_SCENARIO, *,
     Parameters
     ----------
     scenario : str or path-like, default "water-injection"
-        A shipped scenario's name (:func:`available_scenarios`) or a ``.toml`` file
+        A shipped scenario's name (:func:`scenario_names`) or a ``.toml`` file
         (``examples/scenario_template.toml`` shows every key).
     check : bool, default True
         Raise :class:`IncompleteRun` when the run did not do its whole job; with

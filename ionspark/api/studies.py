@@ -5,6 +5,7 @@ commands' work, without the printing)."""
 from __future__ import annotations
 
 import numbers
+import os
 from collections.abc import Callable
 from os import PathLike
 from typing import Any
@@ -20,9 +21,17 @@ from ionspark.studies.settings import (
 Progress = Callable[[str], None]
 
 
-def _jobs(jobs: int | None, default: Callable[[], int]) -> int:
+def _default_jobs() -> int:
+    """The CPUs this process may run on (the range study's default; here, not imported
+    from a study, whose helpers are being moved)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def _jobs(jobs: int | None) -> int:
     if jobs is None:
-        return default()
+        return _default_jobs()
     if isinstance(jobs, bool) or not isinstance(jobs, numbers.Integral) or jobs < 1:
         raise ValueError(f"jobs must be a whole number of at least 1, not {jobs!r}")
     return int(jobs)
@@ -114,11 +123,11 @@ def study_range(*, jobs: int | None = None, out: str | PathLike[str] | None = No
     ...                            window_cycles=100, jobs=1)  # doctest: +SKIP
     >>> res["rows"][0]["verdict"]  # doctest: +SKIP
     """
-    from ionspark.studies.range_study import default_jobs, range_study
+    from ionspark.studies.range_study import range_study
 
     cfg = RangeConfig(**settings_of(RangeConfig, settings, "study_range"))
     cfg.validate()  # before the jobs are counted: the grid's error first, as the CLI
-    return range_study(cfg, _jobs(jobs, default_jobs), out=out, progress=progress)
+    return range_study(cfg, _jobs(jobs), out=out, progress=progress)
 
 
 def study_descriptors(points: int = DEFAULT_POINTS, *, jobs: int | None = None,
@@ -131,7 +140,7 @@ def study_descriptors(points: int = DEFAULT_POINTS, *, jobs: int | None = None,
     points : int, default 31
         Grid points per parameter range (2 to 401).
     jobs : int, optional
-        Worker processes (default: every CPU).
+        Worker processes (default: every CPU this process may use).
     progress : callable, optional
         Called with one line per finished task.
     ccv_order : int, default 9
@@ -155,10 +164,10 @@ def study_descriptors(points: int = DEFAULT_POINTS, *, jobs: int | None = None,
     >>> res = ionspark.study_descriptors(points=5, jobs=2)  # doctest: +SKIP
     >>> res["nominal_mbt"]["ppp_deg"]  # doctest: +SKIP
     """
-    from ionspark.studies.optimal_spark import default_jobs, descriptors_study
+    from ionspark.studies.optimal_spark import descriptors_study
 
     for name, value in (("points", points), ("ccv_order", ccv_order)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral):
             raise ValueError(f"{name} must be a whole number, not {value!r}")
-    return descriptors_study(int(points), _jobs(jobs, default_jobs), progress=progress,
+    return descriptors_study(int(points), _jobs(jobs), progress=progress,
                              ccv_order=int(ccv_order))
