@@ -173,6 +173,14 @@ def test_a_simulated_cycle_and_its_estimate_round_trip():
     assert motored.spark_advance_deg is None and abs(motored.ppp_deg) < 2.0  # compression
 
 
+def test_the_cycle_and_estimate_examples_of_the_docstrings_hold():
+    import doctest
+
+    import ionspark.api.engine
+
+    assert doctest.testmod(ionspark.api.engine).failed == 0
+
+
 def test_simulate_and_estimate_refuse_what_they_cannot_do():
     with pytest.raises(ValueError, match="engine speed 9000 rpm is outside the model's range"):
         ionspark.simulate_cycle(25.0, rpm=9000)

@@ -129,9 +129,9 @@ def simulate_cycle(spark_advance_deg: float | None, *, rpm: float = 1500.0,
     Examples
     --------
     >>> import ionspark
-    >>> c = ionspark.simulate_cycle(25.0, rpm=1500, map_kpa=55, seed=1)  # doctest: +SKIP
-    >>> round(c.ppp_deg, 1), c.ion_current_ua.shape  # doctest: +SKIP
-    (15.2, (128,))
+    >>> c = ionspark.simulate_cycle(25.0, rpm=1500, map_kpa=55, seed=1)
+    >>> round(c.ppp_deg, 1), c.ion_current_ua.shape
+    (13.8, (128,))
     """
     import numpy as np
 
@@ -217,9 +217,10 @@ def estimate(ion_current_ua, *, spark_advance_deg, rpm, theta_deg=None,
     Examples
     --------
     >>> import ionspark
-    >>> c = ionspark.simulate_cycle(25.0, seed=1)  # doctest: +SKIP
+    >>> c = ionspark.simulate_cycle(25.0, seed=1)
     >>> e = ionspark.estimate(c.ion_current_ua, spark_advance_deg=25.0, rpm=1500)
-    >>> e.status, e.ppp_deg - c.ppp_deg  # doctest: +SKIP
+    >>> e.status, round(e.ppp_deg - c.ppp_deg, 2)
+    ('ok', 0.16)
     """
     import numpy as np
 
