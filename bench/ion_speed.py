@@ -12,12 +12,12 @@ import numpy as np
 from plant.daq import DAQ_THETA_DEG, sample
 from plant.ion import draw_ion_shape, ion_current_ua
 from plant.params import SAAB_23, HeatReleaseParams
-from plant.pressure import simulate_cycle
+from plant.pressure import simulate_pressure_cycle
 
 
 def main(n: int = 2000) -> None:
     rpm, ig, dtd = 2300.0, -22.0, 23.0
-    tr = simulate_cycle(SAAB_23, HeatReleaseParams(), rpm, ig, dtd, 17.0)
+    tr = simulate_pressure_cycle(SAAB_23, HeatReleaseParams(), rpm, ig, dtd, 17.0)
     shape = draw_ion_shape(np.random.default_rng(0))
     daq = [sample(tr.theta_deg, y) for y in (tr.pressure_pa, tr.temperature_k, tr.gamma)]
     grids = {

@@ -5,7 +5,7 @@
 Measures, in one run and interleaved round by round so that a noisy shared
 machine hits all of them alike:
 
-* ``simulate_cycle``  the numba kernel and its wrapper at the default step
+* ``simulate_pressure_cycle``  the numba kernel and its wrapper at the default step
   (``SolverParams().step_deg``), one firing cycle IVC -> EVO;
 * ``run_cycle``       the full plant cycle: burn model, CCV draw, kernel and
   descriptors (PPP, MFB, PR50, work, torque), preset "saab";
@@ -45,7 +45,7 @@ from plant import pressure  # noqa: E402
 from plant.combustion import Wiebe  # noqa: E402
 from plant.engine import EngineConfig, run_cycle  # noqa: E402
 from plant.params import SAAB_23, HeatReleaseParams, SolverParams  # noqa: E402
-from plant.pressure import simulate_cycle  # noqa: E402
+from plant.pressure import simulate_pressure_cycle  # noqa: E402
 
 RPM = 2300.0
 HR = HeatReleaseParams()
@@ -90,7 +90,7 @@ def make_workloads():
     spark = [-x for x in ig]
 
     def numba_cycle(i):
-        simulate_cycle(SAAB_23, HR, RPM, ig[i % n_ig], 23.0, 17.0, step_deg=STEP)
+        simulate_pressure_cycle(SAAB_23, HR, RPM, ig[i % n_ig], 23.0, 17.0, step_deg=STEP)
 
     def plant_cycle(i):
         run_cycle(config, spark[i % n_ig], rng)
@@ -103,7 +103,7 @@ def make_workloads():
                             rtol=LOOSE_RTOL)
 
     workloads = {
-        "simulate_cycle": (numba_cycle, 1000),
+        "simulate_pressure_cycle": (numba_cycle, 1000),
         "run_cycle": (plant_cycle, 1000),
         "reference": (reference_cycle, n_ig),
         "reference_loose": (reference_loose_cycle, n_ig),
@@ -115,7 +115,7 @@ def make_workloads():
 
 
 def _kernel_only_workload():
-    """The firing part of the RK4 kernel as ``simulate_cycle`` runs it (from just
+    """The firing part of the RK4 kernel as ``simulate_pressure_cycle`` runs it (from just
     before ignition, the motored companion read from the cached table); None if
     its interface moved."""
     try:
@@ -148,7 +148,7 @@ def measure(repeats: int, scale: float) -> tuple[dict, dict]:
     for fn, _ in workloads.values():  # warm-up: numba compilation, caches, imports
         fn(0)
         fn(1)
-    simulate_cycle(SAAB_23, HR, RPM, None, step_deg=STEP)
+    simulate_pressure_cycle(SAAB_23, HR, RPM, None, step_deg=STEP)
     wall: dict[str, list[float]] = {name: [] for name in workloads}
     cpu: dict[str, list[float]] = {name: [] for name in workloads}
     names = list(workloads)
@@ -181,12 +181,13 @@ def main(argv=None) -> dict:
         print(f"{name:<17}{med[name] * 1e6:>10.1f}{1.0 / med[name]:>10.0f}"
               f"{f'{lo:.0f}..{hi:.0f}':>20}{cpu[name] * 1e6:>10.1f}{1.0 / cpu[name]:>11.0f}")
     if "kernel_only" in cpu:  # CPU medians: less disturbed by other processes than wall time
+        sim = cpu["simulate_pressure_cycle"]
         print(f"CPU split: kernel {cpu['kernel_only'] * 1e6:.1f} us "
-              f"({cpu['kernel_only'] / cpu['simulate_cycle']:.0%} of simulate_cycle), wrapper "
-              f"{(cpu['simulate_cycle'] - cpu['kernel_only']) * 1e6:.1f} us, burn model and "
-              f"descriptors {(cpu['run_cycle'] - cpu['simulate_cycle']) * 1e6:.1f} us")
-    numba_rate = 1.0 / med["simulate_cycle"]
-    ratio = med["reference"] / med["simulate_cycle"]
+              f"({cpu['kernel_only'] / sim:.0%} of simulate_pressure_cycle), wrapper "
+              f"{(sim - cpu['kernel_only']) * 1e6:.1f} us, burn model and "
+              f"descriptors {(cpu['run_cycle'] - sim) * 1e6:.1f} us")
+    numba_rate = 1.0 / med["simulate_pressure_cycle"]
+    ratio = med["reference"] / med["simulate_pressure_cycle"]
     print(f"goal >= {GOAL_CYCLES_PER_S:g} cycles/s: "
           f"{'met' if numba_rate >= GOAL_CYCLES_PER_S else 'MISSED'}; goal >= {GOAL_RATIO:g}x "
           f"the reference: {'met' if ratio >= GOAL_RATIO else 'MISSED'} ({ratio:.0f}x); "
@@ -198,15 +199,15 @@ def main(argv=None) -> dict:
         "reference_loose_cycles_per_s": round(1.0 / med["reference_loose"], 2),
         "ratio": round(ratio, 1),
         "run_cycle_ratio": round(med["reference"] / med["run_cycle"], 1),
-        "ratio_loose": round(med["reference_loose"] / med["simulate_cycle"], 1),
+        "ratio_loose": round(med["reference_loose"] / med["simulate_pressure_cycle"], 1),
         "kernel_only_us_per_cycle": (round(med["kernel_only"] * 1e6, 2)
                                      if "kernel_only" in med else None),
-        "numba_cycles_per_s_cpu": round(1.0 / cpu["simulate_cycle"], 1),
+        "numba_cycles_per_s_cpu": round(1.0 / cpu["simulate_pressure_cycle"], 1),
         "run_cycle_cycles_per_s_cpu": round(1.0 / cpu["run_cycle"], 1),
         "reference_cycles_per_s_cpu": round(1.0 / cpu["reference"], 2),
-        "ratio_cpu": round(cpu["reference"] / cpu["simulate_cycle"], 1),
+        "ratio_cpu": round(cpu["reference"] / cpu["simulate_pressure_cycle"], 1),
         "step_deg": STEP,
-        "us_per_cycle": round(med["simulate_cycle"] * 1e6, 2),
+        "us_per_cycle": round(med["simulate_pressure_cycle"] * 1e6, 2),
         "repeats": args.repeats,
     }
     print(json.dumps(figures))

@@ -194,7 +194,7 @@ def solve_reference(
 ) -> ReferenceCycle:
     """One closed cycle IVC -> EVO with solve_ivp (RK45), reported on the plant's grid.
 
-    The grid is the one ``plant.pressure.simulate_cycle`` uses for ``step_deg``
+    The grid is the one ``plant.pressure.simulate_pressure_cycle`` uses for ``step_deg``
     (the span divided into round(span / step_deg) equal steps). ``with_dpdtheta``
     also evaluates dp/dtheta on the grid (one more right-hand side per node)."""
     model = ReferenceModel(geometry, heat_release, rpm, ignition_deg, dtd_deg, dtb_deg)

@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 
 from plant.geometry import dvolume, volume, wall_area_m2
 from plant.params import PEG_METHODS, EngineGeometry, HeatReleaseParams
-from plant.pressure import simulate_cycle
+from plant.pressure import simulate_pressure_cycle
 from plant.traces import PressureTrace, TraceError, check_coverage
 
 MFB_LEVELS = (0.10, 0.45, 0.50, 0.85)
@@ -307,7 +307,7 @@ def motored_companion(theta_deg: np.ndarray, geometry: EngineGeometry, hr: HeatR
                       ) -> np.ndarray:
     """The model's motored pressure at ``theta_deg`` for the same IVC state and the
     same γ slope as the firing analysis (the companion of Woschni's p_f - p_m)."""
-    tr = simulate_cycle(geometry, replace(hr, b_motored=b, p_ivc_pa=pivc_pa), rpm, None,
+    tr = simulate_pressure_cycle(geometry, replace(hr, b_motored=b, p_ivc_pa=pivc_pa), rpm, None,
                         step_deg=step_deg)
     return hermite(tr.theta_deg, tr.pressure_pa, tr.dpdtheta_pa_per_deg, theta_deg)
 

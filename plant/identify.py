@@ -13,7 +13,7 @@ the trace), or at values the caller sets.
 Residuals (Publ. 6 Sec. 4.1), on a motored cycle (b = b_motored):
 
 * ``pressure`` (eq. 12): r_i = C p_i(Θ) + p0 - p_m,i, p_i(Θ) the model pressure
-  at the true angle θ_i + θ0: the plant's :func:`plant.pressure.simulate_cycle`
+  at the true angle θ_i + θ0: the plant's :func:`plant.pressure.simulate_pressure_cycle`
   from p_ivc with Q_ch = 0, read between its nodes with the cubic Hermite
   interpolant of (p, dp/dθ);
 * ``heat-release`` (eqs. 10-11): r_i = Q_i(Θ), the gross heat release of
@@ -62,7 +62,7 @@ from plant.params import (
     EngineGeometry,
     HeatReleaseParams,
 )
-from plant.pressure import simulate_cycle
+from plant.pressure import simulate_pressure_cycle
 from plant.sensors import leakage_drift_pa
 from plant.traces import PressureTrace, check_coverage
 
@@ -157,7 +157,7 @@ def predicted_pressure(model: MotoredModel, theta_rec: np.ndarray,
                        th: Mapping[str, float]) -> np.ndarray:
     """C p(θ_rec + θ0; Θ) + p0: the measured pressure the model predicts (Publ. 6 eq. 12)."""
     g, hr = model.records(th)
-    tr = simulate_cycle(g, hr, model.rpm, None, step_deg=model.step_deg)
+    tr = simulate_pressure_cycle(g, hr, model.rpm, None, step_deg=model.step_deg)
     p, dp = tr.pressure_pa, tr.dpdtheta_pa_per_deg
     if model.tau_c_s is not None:  # Publ. 6 eq. 9: C (p - Δp) + p0
         drift = leakage_drift_pa(tr.theta_deg, p, model.rpm, model.tau_c_s)

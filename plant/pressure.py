@@ -357,14 +357,14 @@ def _first_burning_node(theta0: float, step: float, ignition_deg: float, n_steps
 
 @dataclass(frozen=True)
 class CycleSetup:
-    """Everything :func:`simulate_cycle` needs besides the spark and the burn
+    """Everything :func:`simulate_pressure_cycle` needs besides the spark and the burn
     angles, for one engine, parameter set, speed, gamma slope and grid (see
     :func:`cycle_setup`). A caller that runs many cycles at one condition keeps
     it and calls :func:`simulate_prepared`, skipping the per-call cache lookup
     (hashing the parameter records) and the grid arithmetic."""
 
     ivc_deg: float
-    step: float  # deg, span / n_steps exactly as simulate_cycle computes it
+    step: float  # deg, span / n_steps exactly as simulate_pressure_cycle computes it
     n_steps: int
     rpm: float
     b: float
@@ -400,7 +400,7 @@ def _cycle_setup(geometry: EngineGeometry, hr: HeatReleaseParams, rpm: float, b:
                       float(g[7]), g, table, stages, vol_half, dvol_half, area_half, theta, vol)
 
 
-def simulate_cycle(
+def simulate_pressure_cycle(
     geometry: EngineGeometry,
     heat_release: HeatReleaseParams,
     rpm: float,
@@ -425,7 +425,7 @@ def simulate_cycle(
 
 def simulate_prepared(setup: CycleSetup, ignition_deg: float | None, dtd_deg: float = 23.0,
                       dtb_deg: float = 17.0) -> CycleTrace:
-    """:func:`simulate_cycle` from its :class:`CycleSetup` (which says motored or
+    """:func:`simulate_pressure_cycle` from its :class:`CycleSetup` (which says motored or
     firing: ``ignition_deg`` None needs a motored one, a number a firing one)."""
     s = setup
     out = s.table.copy()

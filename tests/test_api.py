@@ -110,8 +110,7 @@ def test_a_run_that_cannot_start_is_a_value_error_in_the_librarys_words(tmp_path
 
 # The plant gives up on the ECU's spark and the host's answer after a microsecond (each
 # node's lockstep wait): cycles run on without them, and cycles.csv has rows lacking
-# EcuSpark or HostCorrection, which makes the run incomplete. (A tiny `timeout` does not
-# do: on the virtual bus the launcher raises LaunchError and writes no summary at all.)
+# EcuSpark or HostCorrection, which makes the run incomplete.
 IMPATIENT_PLANT = "\n[plant]\nspark_timeout_s = 0.000001\nanswer_timeout_s = 0.000001\n"
 
 
@@ -128,6 +127,20 @@ def test_an_incomplete_run_is_returned_with_check_false_and_raised_otherwise(tmp
     assert err.result.complete is False and err.result.out_dir == tmp_path / "b"
     assert str(err) == (f"run incomplete ({err.result.problem}); partial results in "
                         f"{tmp_path / 'b'}")
+
+
+def test_a_run_that_times_out_keeps_what_it_recorded(tmp_path):
+    """The launcher's timeout ends the run, and what was recorded is still written,
+    said to be incomplete, not thrown away."""
+    r = quietly(scenario="controller-on", cycles=50_000, timeout=1.0, out=tmp_path / "slow",
+                plots=False, check=False)  # ~50 s of work at the fastest, stopped after 1
+    assert r.complete is False
+    assert "launcher: run did not finish within 1 s" in r.problem, r.problem
+    assert r.summary["errors"] == {"launcher": "run did not finish within 1 s"}
+    rows = len(r.cycles["cycle"])
+    # the cycles that ran are there (the one in flight when it stopped may be too)
+    assert 0 < rows < 50_000 and r.summary["cycles"] <= rows <= r.summary["cycles"] + 1
+    assert (tmp_path / "slow" / "summary.json").is_file() and r.log_path.stat().st_size > 0
 
 
 # ------------------------------------------------------------ (d) a loop that did not close
@@ -292,7 +305,7 @@ def test_the_studies_take_their_settings_by_name():
         ionspark.study_descriptors(point=5)
     with pytest.raises(ValueError, match="ppp_ref_deg must be deg ATDC or 'calibrated'"):
         ionspark.study_efficiency(ppp_ref_deg="soon")
-    with pytest.raises(ValueError, match="--ppp-ref must be within 0..40"):
+    with pytest.raises(ValueError, match="ppp_ref_deg must be within 0..40"):
         ionspark.study_efficiency(ppp_ref_deg=50)  # an int is a number of degrees too
     with pytest.raises(ValueError, match="engine speed 9000 rpm is outside"):
         ionspark.study_range(rpm=[9000])

@@ -15,7 +15,7 @@ import pytest
 
 from plant.descriptors import hermite_peak
 from plant.params import SAAB_23, HeatReleaseParams, SolverParams
-from plant.pressure import simulate_cycle
+from plant.pressure import simulate_pressure_cycle
 
 HR = HeatReleaseParams()
 STEP = SolverParams().step_deg
@@ -52,7 +52,7 @@ def hermite_peak_value(theta, p, dp, ppp):
                 ids=lambda ig: "motored" if ig is None else f"ig{ig:+g}")
 def pair(request):
     ig = request.param
-    plant = simulate_cycle(SAAB_23, HR, RPM, ig, step_deg=STEP)
+    plant = simulate_pressure_cycle(SAAB_23, HR, RPM, ig, step_deg=STEP)
     reference = ref.solve_reference(SAAB_23, HR, RPM, ig, step_deg=STEP)
     return ig, plant, reference
 

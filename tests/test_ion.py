@@ -25,7 +25,7 @@ from plant.ion import (
     saitzkoff_ratio,
 )
 from plant.params import SAAB_23, HeatReleaseParams
-from plant.pressure import simulate_cycle
+from plant.pressure import simulate_pressure_cycle
 
 RPM = 2300.0
 DTD = 23.0
@@ -36,7 +36,7 @@ SPARK_ADVANCES = (10.0, 15.0, 20.0, 25.0, 30.0, 35.0)
 @cache
 def trace(sa: float | None, rpm: float = RPM, p_ivc_pa: float = 0.5e5, qin_j: float = 600.0):
     hr = replace(HeatReleaseParams(), p_ivc_pa=p_ivc_pa, qin_j=qin_j)
-    return simulate_cycle(SAAB_23, hr, rpm, None if sa is None else -sa, DTD, DTB)
+    return simulate_pressure_cycle(SAAB_23, hr, rpm, None if sa is None else -sa, DTD, DTB)
 
 
 def components(tr, shape=None, ignition=None, rpm=RPM, params=DEFAULT_ION_PARAMS, **kw):

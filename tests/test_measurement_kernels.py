@@ -138,7 +138,7 @@ def test_run_cycle_is_simulate_cycle_and_describe():
     """run_cycle's per-config setup cache gives what the straightforward composition gives."""
     from plant.combustion import draw_burn_angles, mean_burn_angles
     from plant.descriptors import describe
-    from plant.pressure import simulate_cycle
+    from plant.pressure import simulate_pressure_cycle
 
     engine = EngineConfig.from_preset("saab")
     pick = np.random.default_rng(8)
@@ -150,12 +150,12 @@ def test_run_cycle_is_simulate_cycle_and_describe():
             got = run_cycle(cfg, sa, np.random.default_rng(k))
             hr, op = cfg.cycle_heat_release(), cfg.operating_point
             if sa is None:
-                tr = simulate_cycle(cfg.geometry, hr, op.rpm, None)
+                tr = simulate_pressure_cycle(cfg.geometry, hr, op.rpm, None)
                 dtd = dtb = float("nan")
             else:
                 dtd, dtb = mean_burn_angles(cfg.burn, -sa, op.rpm, hr.p_ivc_pa, cfg.environment)
                 dtd, dtb = draw_burn_angles(cfg.burn, -sa, dtd, dtb, np.random.default_rng(k))
-                tr = simulate_cycle(cfg.geometry, hr, op.rpm, -sa, dtd, dtb)
+                tr = simulate_pressure_cycle(cfg.geometry, hr, op.rpm, -sa, dtd, dtb)
             ref = describe(tr, cfg.geometry, cfg.friction, op.map_kpa, dtd, dtb)
             assert repr(got.result) == repr(ref)
             for f in ("pressure_pa", "motored_pressure_pa", "dpdtheta_pa_per_deg",

@@ -9,7 +9,7 @@ import pytest
 
 from plant.daq import DAQ_THETA_DEG, AdcScale, from_counts, sample, to_counts
 from plant.params import SAAB_23, HeatReleaseParams
-from plant.pressure import simulate_cycle
+from plant.pressure import simulate_pressure_cycle
 from plant.sensors import (
     PressureSensorParams,
     SensorDraws,
@@ -24,7 +24,7 @@ PRESSURE = AdcScale(lsb=2500.0, offset=-1.0e5, bits=12)
 
 @pytest.fixture(scope="module")
 def cycle_1000rpm():
-    return simulate_cycle(SAAB_23, HeatReleaseParams(), 1000.0, -20.0, 23.0, 17.0)
+    return simulate_pressure_cycle(SAAB_23, HeatReleaseParams(), 1000.0, -20.0, 23.0, 17.0)
 
 
 # --- sensor --------------------------------------------------------------------------
@@ -91,7 +91,7 @@ def test_leakage_drift_follows_publ6_table1(cycle_1000rpm):
     assert rel[2.2] / rel[22.0] == pytest.approx(10.0, rel=0.05)
     assert rel[0.70] / rel[6.96] == pytest.approx(6.96 / 0.70, rel=0.05)
     # The effect is smaller at higher speed (less time per cycle).
-    fast = simulate_cycle(SAAB_23, HeatReleaseParams(), 3000.0, -20.0, 23.0, 17.0)
+    fast = simulate_pressure_cycle(SAAB_23, HeatReleaseParams(), 3000.0, -20.0, 23.0, 17.0)
     d = leakage_drift_pa(fast.theta_deg, fast.pressure_pa, 3000.0, 2.2)
     assert np.ptp(d) / fast.pressure_pa.max() < rel[2.2] / 2.0
 

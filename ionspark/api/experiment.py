@@ -8,10 +8,7 @@ options write the same ``cycles.csv``.
 
 from __future__ import annotations
 
-import math
-import numbers
 import warnings
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 from os import PathLike
@@ -21,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from ionspark.api._keywords import settings_of
 from ionspark.jsonable import jsonable
 from ionspark.lab.errors import LaunchError
-from ionspark.lab.options import DEFAULT_SCENARIO, RESTARTABLE, SPAWN_MODES, RunOptions
+from ionspark.lab.options import DEFAULT_SCENARIO, RunOptions, parse_restart
 
 if TYPE_CHECKING:  # annotations only: numpy is imported when the table is read
     import numpy as np
@@ -173,7 +170,11 @@ def run_experiment(scenario: str | PathLike[str] | None = DEFAULT_SCENARIO, *,
         raise TypeError("run_experiment: give plots=False, not no_plots=True")
     options = settings_of(RunOptions, {"quiet": quiet, "no_plots": not plots, **overrides},
                           "run_experiment")
-    _check_options(options)
+    if options.get("restart") is not None:
+        try:
+            options["restart"] = parse_restart(options["restart"])
+        except ValueError as exc:
+            raise LaunchError(f"restart {exc}") from None
     opts = RunOptions(scenario=None if scenario is None else str(scenario), **options)
 
     from ionspark.lab.experiment import incomplete_reason, run
@@ -190,39 +191,9 @@ def run_experiment(scenario: str | PathLike[str] | None = DEFAULT_SCENARIO, *,
         log_path=out_dir / "can.log", complete=bool(summary["complete"]),
         problem=None if summary["complete"] else incomplete_reason(summary),
         loop_warnings=said,
-        # run() writes the figure only with plots on and rows to plot; an older one
-        # may lie in the directory otherwise, and is not this run's
-        figures=(figure,) if plots and summary["cycles"] > 0 and figure.is_file() else ())
+        # run() removes an older figure first and writes one with plots on and rows to plot
+        figures=(figure,) if figure.is_file() else ())
     if check and not result.complete:
         raise IncompleteRun(f"run incomplete ({result.problem}); partial results in "
                             f"{out_dir}", result)
     return result
-
-
-def _check_options(options: dict[str, Any]) -> None:
-    """What the command line's argument types check and the launcher does not
-    (``ionspark.cli.run``: ``positive_float``, ``--spawn``'s choices, ``restart_roles``);
-    ``restart`` is made the frozenset the launcher takes."""
-    for key in ("timeout", "status_period", "restart_delay"):
-        value = options.get(key)
-        if value is not None and not (isinstance(value, numbers.Real) and math.isfinite(value)
-                                      and value > 0):
-            raise LaunchError(f"{key} must be a positive number of seconds, not {value!r}")
-    spawn = options.get("spawn")
-    if spawn is not None and spawn not in SPAWN_MODES:
-        raise LaunchError(f"spawn {spawn!r} is not one of {', '.join(SPAWN_MODES)}")
-    restart = options.get("restart")
-    if restart is not None:
-        names = _names(restart)
-        unknown = sorted(names - set(RESTARTABLE))
-        if unknown or not names:
-            raise LaunchError(f"restart {', '.join(unknown) or restart!r}: the nodes that can "
-                              f"be restarted are {', '.join(RESTARTABLE)} (a new plant would be "
-                              f"a new experiment)")
-        options["restart"] = frozenset(names)
-
-
-def _names(value: str | Iterable[str]) -> set[str]:
-    items = value.split(",") if isinstance(value, str) else value
-    names = {str(n).strip() for n in items if str(n).strip()}
-    return {"recorder" if n == "record" else n for n in names}

@@ -5,7 +5,6 @@ commands' work, without the printing)."""
 from __future__ import annotations
 
 import numbers
-import os
 from collections.abc import Callable
 from os import PathLike
 from typing import Any
@@ -21,17 +20,11 @@ from ionspark.studies.settings import (
 Progress = Callable[[str], None]
 
 
-def _default_jobs() -> int:
-    """The CPUs this process may run on (the range study's default; here, not imported
-    from a study, whose helpers are being moved)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
 def _jobs(jobs: int | None) -> int:
     if jobs is None:
-        return _default_jobs()
+        from ionspark.studies.pool import default_jobs
+
+        return default_jobs()
     if isinstance(jobs, bool) or not isinstance(jobs, numbers.Integral) or jobs < 1:
         raise ValueError(f"jobs must be a whole number of at least 1, not {jobs!r}")
     return int(jobs)
@@ -76,9 +69,6 @@ def study_efficiency(*, progress: Progress | None = None, **settings: Any) -> di
     from ionspark.studies.efficiency import check_config, efficiency
 
     cfg = StudyConfig(**settings_of(StudyConfig, settings, "study_efficiency"))
-    ref = cfg.ppp_ref_deg
-    if isinstance(ref, str) and ref != "calibrated":  # check_config tests numbers only
-        raise ValueError(f"ppp_ref_deg must be deg ATDC or 'calibrated', not {ref!r}")
     check_config(cfg)
     return efficiency(cfg, progress)
 

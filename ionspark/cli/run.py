@@ -17,6 +17,7 @@ from ionspark.lab.options import (
     RESTARTABLE,
     SPAWN_MODES,
     RunOptions,
+    parse_restart,
 )
 from ionspark.scenario import PACES
 
@@ -57,16 +58,10 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
 
 def restart_roles(text: str) -> frozenset[str]:
     """``--restart``'s comma-separated node names (argparse type)."""
-    names = {n.strip() for n in text.split(",") if n.strip()}
-    names = {"recorder" if n == "record" else n for n in names}
-    unknown = sorted(names - set(RESTARTABLE))
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(
-            f"{', '.join(unknown) or text!r}: the nodes that can be restarted are "
-            f"{', '.join(RESTARTABLE)} (a new plant would be a new experiment)")
-    return frozenset(names)
-
-
+    try:
+        return parse_restart(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _ms(x) -> str:

@@ -7,10 +7,14 @@ from dataclasses import replace
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.options import DEFAULT_SCENARIO, RunOptions
 
-#: [plant] keys that a scenario sets elsewhere (one place for each fact).
+#: Node keys that a scenario sets elsewhere (one place for each fact); the test cell's
+#: first command would replace the [host] and [ecu] ones before they did anything.
 RESERVED = {"plant": {"cycles": "the top-level 'cycles'", "seed": "the top-level 'seed'",
                       "rpm": "[testcell] rpm", "map_kpa": "[testcell] map_kpa",
-                      "water": "[testcell] water"}}
+                      "water": "[testcell] water"},
+            "host": {"ppp_ref_deg": "[testcell] ppp_ref_deg",
+                     "feedback": "[testcell] feedback"},
+            "ecu": {"closed_loop": "[testcell] controller"}}
 
 
 # ------------------------------------------------------------------ scenario

@@ -23,10 +23,14 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
     (:func:`incomplete_reason` says what is missing when not). Raises
     :class:`LaunchError` for a run that cannot start (bad scenario, bus, options)."""
     args = opts
+    try:
+        opts.validate()
+    except ValueError as exc:
+        raise LaunchError(str(exc)) from None
     sc, configs = load_run(args)
     out_dir = Path(args.out or Path("out") / sc.name).absolute()
     out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("summary.json", "cycles.csv", "can.log"):
+    for stale in ("summary.json", "cycles.csv", "can.log", "experiment.png"):
         (out_dir / stale).unlink(missing_ok=True)  # never leave an old result looking new
     timeout = args.timeout or max(120.0, 0.05 * sc.cycles * configs["plant"].cylinders)
     cfg = bus_config(args)

@@ -9,6 +9,9 @@ started as its own process gets them back as flags (:func:`ionspark.lab.spawn.no
 
 from __future__ import annotations
 
+import math
+import numbers
+from collections.abc import Iterable
 from dataclasses import dataclass, fields
 
 #: The scenario a run plays when none is named.
@@ -54,6 +57,19 @@ class RunOptions:
     restart_delay: float = 1.0
     wait_peers: bool = True  # a lone plant node waits for the others' heartbeats
 
+    def validate(self) -> None:
+        """``ValueError`` naming the first setting a run cannot take (the scenario's own
+        overrides are checked where the scenario is loaded)."""
+        for key in ("timeout", "status_period", "restart_delay"):
+            value = getattr(self, key)
+            if value is not None and not (isinstance(value, numbers.Real)
+                                          and math.isfinite(value) and value > 0):
+                raise ValueError(f"{key} must be a positive number of seconds, not {value!r}")
+        if self.spawn is not None and self.spawn not in SPAWN_MODES:
+            raise ValueError(f"spawn {self.spawn!r} is not one of {', '.join(SPAWN_MODES)}")
+        if self.restart is not None:
+            parse_restart(self.restart)
+
     @classmethod
     def from_namespace(cls, ns) -> RunOptions:
         """The options an ``RunOptions`` (or any object) carries; the rest default."""
@@ -68,3 +84,17 @@ class RunOptions:
             raise TypeError(f"unknown run option(s) {', '.join(unknown)}; "
                             f"known: {', '.join(sorted(known))}")
         return cls(scenario=scenario, **overrides)
+
+
+def parse_restart(value: str | Iterable[str]) -> frozenset[str]:
+    """The nodes of a ``restart`` setting ("host,ecu" or names; "record" is the
+    recorder); ``ValueError`` for an empty one or a node that cannot be restarted."""
+    items = value.split(",") if isinstance(value, str) else value
+    names = {str(n).strip() for n in items if str(n).strip()}
+    names = {"recorder" if n == "record" else n for n in names}
+    unknown = sorted(names - set(RESTARTABLE))
+    if unknown or not names:
+        raise ValueError(f"{', '.join(unknown) or repr(value)}: the nodes that can be "
+                         f"restarted are {', '.join(RESTARTABLE)} (a new plant would be a "
+                         f"new experiment)")
+    return frozenset(names)

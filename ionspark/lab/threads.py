@@ -10,7 +10,6 @@ import uuid
 from pathlib import Path
 
 from ionspark.lab.buses import DEFAULT_CHANNEL, can
-from ionspark.lab.errors import LaunchError
 from ionspark.lab.gateway import Gateway, one_cpu
 from ionspark.lab.nodes import PEER_NAMES, make_node
 from ionspark.lab.options import ROLES
@@ -53,15 +52,16 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
     if gateway is not None:
         gateway.start()
     threads = {r: start_thread(runners[r]) for r in ROLES}
+    timed_out = None
     try:
         while threads["plant"].is_alive() and not stop.is_set():
             threads["plant"].join(0.25)
             bar.update(plant.published, usable=(host.applied_ok, host.applied_estimates))
             if monitor is not None:
                 monitor.poll(time.monotonic())
-            if time.monotonic() - t0 > timeout_s:
+            if time.monotonic() - t0 > timeout_s:  # what was recorded is still written
+                timed_out = f"run did not finish within {timeout_s:g} s"
                 stop.set()
-                raise LaunchError(f"run did not finish within {timeout_s:g} s")
         threads["recorder"].join(2.0)  # it drains the last answers, then stops
     finally:
         stop.set()
@@ -78,6 +78,8 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
         bar.close(plant.published)
     wall = time.monotonic() - t0
     errors = {r: repr(x.error) for r, x in runners.items() if x.error is not None}
+    if timed_out is not None:
+        errors["launcher"] = timed_out
     if gateway is not None and gateway.error is not None:
         errors["gateway"] = repr(gateway.error)
     nodes["recorder"].write()

@@ -405,12 +405,16 @@ def check_config(cfg: StudyConfig) -> None:
     get_controller(cfg.controller, cfg.gain)
     check_inputs(cfg.rpm, cfg.map_kpa, None)
     if cfg.cycles < 20 or cfg.warmup < 0:
-        raise ValueError("--cycles must be at least 20 and --warmup not negative")
+        raise ValueError("cycles must be at least 20 and warmup not negative")
     if not all(0.0 <= w <= 1.0 for w in cfg.water):
-        raise ValueError("--water levels must be within 0..1")
+        raise ValueError("water levels must be within 0..1")
     if not all(0.5 <= b <= 2.0 for b in cfg.burn_scale):
-        raise ValueError("--burn scale factors must be within 0.5..2")
+        raise ValueError("burn_scale factors must be within 0.5..2")
     if not all(0.1 <= c <= 5.0 for c in cfg.c1_scale):
-        raise ValueError("--c1 scale factors must be within 0.1..5")
-    if isinstance(cfg.ppp_ref_deg, float) and not 0.0 <= cfg.ppp_ref_deg <= 40.0:
-        raise ValueError("--ppp-ref must be within 0..40 deg ATDC")
+        raise ValueError("c1_scale factors must be within 0.1..5")
+    ref = cfg.ppp_ref_deg
+    if isinstance(ref, str) and ref != "calibrated":
+        raise ValueError(f"ppp_ref_deg must be deg ATDC or 'calibrated', not {ref!r}")
+    if (isinstance(ref, (int, float)) and not isinstance(ref, bool)
+            and not 0.0 <= ref <= 40.0):  # NaN fails too
+        raise ValueError("ppp_ref_deg must be within 0..40 deg ATDC")

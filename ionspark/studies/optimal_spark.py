@@ -191,8 +191,10 @@ def descriptors_study(points: int = DEFAULT_POINTS, jobs: int = 1,
                       ccv_order: int = osa.CCV_QUADRATURE_ORDER) -> dict:
     """The whole study: Table 4 rows, figure grids, Fig. 30 loss, Sec. 8 CCV shift,
     Sec. 9.1 ambiguity, Sec. 9.3 gains. Same result for any ``jobs``."""
-    if not MIN_POINTS <= points <= MAX_POINTS:
-        raise ValueError(f"points must be within {MIN_POINTS}..{MAX_POINTS}, got {points}")
+    if not isinstance(points, int) or not MIN_POINTS <= points <= MAX_POINTS:
+        raise ValueError(f"points must be within {MIN_POINTS}..{MAX_POINTS}, got {points!r}")
+    if not isinstance(jobs, int) or jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs!r}")
     if not MIN_CCV_ORDER <= ccv_order <= MAX_CCV_ORDER:
         raise ValueError(f"ccv_order must be within {MIN_CCV_ORDER}..{MAX_CCV_ORDER}, "
                          f"got {ccv_order}")

@@ -83,7 +83,7 @@ def with_reference(sc, ppp_ref_deg: float):
     return replace(sc, testcell=cell)
 
 
-def run_experiment(sc, configs: dict, out_dir: Path) -> dict:
+def run_point_experiment(sc, configs: dict, out_dir: Path) -> dict:
     """The run, as ``ionspark run`` does it on the virtual bus (summary.json written)."""
     from ionspark.lab.summary import write_results
     from ionspark.lab.threads import run_threads
@@ -195,7 +195,7 @@ def run_point(task: PointTask) -> dict:
     note = feasibility(phys)
     sc = with_reference(sc, phys.mbt_ppp_deg)
     out_dir = Path(task.out_dir)
-    summary = run_experiment(sc, configs, out_dir)
+    summary = run_point_experiment(sc, configs, out_dir)
     c = read_cycles(out_dir / "cycles.csv") if summary["cycles"] else {}
     cylinders = configs["plant"].monitored_cylinders()
     per_cyl = {}
