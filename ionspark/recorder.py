@@ -40,7 +40,7 @@ COLUMNS = (
     "water_on", "controller_on", "estimate_status", "ecu_status", "deadline_miss",
     "misfire", "dtd_deg", "dtb_deg", "loop_state",
 )
-REQUIRED = ("spark_advance_deg", "ppp_est_deg", "ppp_true_deg")
+ROW_REQUIRES = ("spark_advance_deg", "ppp_est_deg", "ppp_true_deg")
 #: Engine cycles behind the newest EngineState whose rows are still open (may still
 #: get frames). In lockstep every frame of a cycle comes before the next cycle's
 #: trigger; in real time the host answers within the cycle (a deadline miss
@@ -247,7 +247,7 @@ class RecorderNode(NodeBase):
     def _write_row(self, row: dict, ppp_ref: float) -> None:
         row.setdefault("ppp_ref_deg", ppp_ref)
         self.written_rows += 1
-        self._written_incomplete += any(k not in row for k in REQUIRED)
+        self._written_incomplete += any(k not in row for k in ROW_REQUIRES)
         if self._csv_writer is not None:
             self._csv_writer.writerow({k: _fmt(row.get(k)) for k in COLUMNS})
 
@@ -259,7 +259,7 @@ class RecorderNode(NodeBase):
     def incomplete_rows(self) -> int:
         return self._written_incomplete + sum(
             1 for rows in self.open_rows.values() for r in rows.values()
-            if any(k not in r for k in REQUIRED))
+            if any(k not in r for k in ROW_REQUIRES))
 
     def write(self) -> None:
         """Close can.log and cycles.csv (the rows still open written now), both

@@ -43,10 +43,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field, replace
 
-from pc_host.reference_map import DEFAULT as DEFAULT_REFERENCE_MAP
-from pc_host.reference_map import ReferenceMap
-from pc_host.thermal_trim import DEFAULT as DEFAULT_TRIM
-from pc_host.thermal_trim import ReferenceTrim, TrimCalibration
+from pc_host.reference_map import DEFAULT_REFERENCE_MAP, ReferenceMap
+from pc_host.thermal_trim import DEFAULT_TRIM, ReferenceTrim, TrimCalibration
 
 
 @dataclass(frozen=True)

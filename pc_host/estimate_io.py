@@ -42,7 +42,7 @@ N_SAMPLES = 128
 FIRST_SAMPLE_DEG = -33.0
 THETA_DEG = FIRST_SAMPLE_DEG + np.arange(N_SAMPLES, dtype=float)  # the DAQ's trigger angles
 SAMPLE_COLUMNS = tuple(f"i{k}" for k in range(N_SAMPLES))
-REQUIRED = ("cycle", "spark_advance_deg", "rpm")
+REQUIRED_COLUMNS = ("cycle", "spark_advance_deg", "rpm")
 OUTPUT_COLUMNS = ("cycle", "cylinder", "ppp_est_deg", "status", "fit", "ppp_true_deg")
 
 
@@ -127,10 +127,10 @@ def _check_header(header: list[str], where: str) -> dict[str, int]:
         if col in index:
             raise BufferFileError(f"{where}: column {col!r} appears twice")
         index[col] = k
-    missing = [c for c in REQUIRED if c not in index]
+    missing = [c for c in REQUIRED_COLUMNS if c not in index]
     if missing:
         raise BufferFileError(f"{where}: missing column(s) {', '.join(map(repr, missing))} "
-                              f"(need {', '.join(REQUIRED)}, i0..i{N_SAMPLES - 1})")
+                              f"(need {', '.join(REQUIRED_COLUMNS)}, i0..i{N_SAMPLES - 1})")
     samples = [c for c in index if c[:1] == "i" and c[1:].isascii() and c[1:].isdigit()]
     absent = [c for c in SAMPLE_COLUMNS if c not in index]
     extra = sorted(set(samples) - set(SAMPLE_COLUMNS), key=lambda c: int(c[1:]))
@@ -156,14 +156,14 @@ def read_buffers(path: str | Path) -> Buffers:
         try:
             header = [c.strip() for c in next(r for r in reader if any(f.strip() for f in r))]
         except StopIteration:
-            raise BufferFileError(f"{name}: empty file, expected a header line "
-                                  f"({', '.join(REQUIRED)}, i0..i{N_SAMPLES - 1})") from None
+            raise BufferFileError(f"{name}: empty file, expected a header line ("
+                                  f"{', '.join(REQUIRED_COLUMNS)}, i0..i{N_SAMPLES - 1})") from None
         except csv.Error as exc:
             raise BufferFileError(f"{name} line {reader.line_num} (header): {exc}") from None
         index = _check_header(header, f"{name} line {reader.line_num} (header)")
         cols = {c: index[c] for c in ("cylinder", "ppp_true_deg", "map_kpa") if c in index}
         samples = [index[c] for c in SAMPLE_COLUMNS]
-        out: dict[str, list] = {c: [] for c in (*REQUIRED, *cols)}
+        out: dict[str, list] = {c: [] for c in (*REQUIRED_COLUMNS, *cols)}
         ion: list[list[float]] = []
         row = 0
         try:
@@ -311,7 +311,7 @@ def write_buffers(path: str | Path, buffers: Buffers) -> None:
     optional = {k: v for k, v in optional.items() if v is not None}
     with atomic_open(path) as f:
         w = csv.writer(f)
-        w.writerow([*REQUIRED, *optional, *SAMPLE_COLUMNS])
+        w.writerow([*REQUIRED_COLUMNS, *optional, *SAMPLE_COLUMNS])
         for k in range(len(buffers)):
             head = [int(buffers.cycle[k]), f"{buffers.spark_advance_deg[k]:.6g}",
                     f"{buffers.rpm[k]:.6g}"]

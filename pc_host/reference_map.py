@@ -72,4 +72,4 @@ class ReferenceMap:
         return self.lookup(rpm, map_kpa) - self.lookup(ANCHOR_RPM, ANCHOR_MAP_KPA)
 
 
-DEFAULT = ReferenceMap(np.array(RPM), np.array(MAP_KPA), np.array(MBT_PPP_DEG))
+DEFAULT_REFERENCE_MAP = ReferenceMap(np.array(RPM), np.array(MAP_KPA), np.array(MBT_PPP_DEG))

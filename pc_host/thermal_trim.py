@@ -354,4 +354,4 @@ def load_calibration(path=None) -> TrimCalibration:
         raise ValueError(f"thermal trim calibration {where}: {why}") from None
 
 
-DEFAULT = load_calibration()
+DEFAULT_TRIM = load_calibration()

@@ -16,10 +16,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numba import njit
 
-from plant.params import EngineGeometry, FrictionModel
+from plant.params import MFB_LEVELS, EngineGeometry, FrictionModel
 from plant.pressure import CycleTrace
-
-MFB_LEVELS = (0.10, 0.45, 0.50, 0.85)
 
 
 @njit(cache=True)

@@ -38,11 +38,10 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from plant.geometry import dvolume, volume, wall_area_m2
-from plant.params import PEG_METHODS, EngineGeometry, HeatReleaseParams
+from plant.params import MFB_LEVELS, PEG_METHODS, EngineGeometry, HeatReleaseParams
 from plant.pressure import simulate_pressure_cycle
 from plant.traces import PressureTrace, TraceError, check_coverage
 
-MFB_LEVELS = (0.10, 0.45, 0.50, 0.85)
 ZERO_WINDOW_DEG = 80.0  # Publ. 6 Sec. 2.7
 PIVC_FIT_DEG = 10.0  # the IVC datum: quadratic fit of the first 10 deg of the trace
 

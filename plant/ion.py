@@ -386,7 +386,7 @@ def _flame_peak(x, amp, rise, decay, tail_frac, tail_deg):
 
 
 @njit(cache=True, error_model="numpy")
-def _ion_kernel(theta, pres, temp, gamma, noise, spark_deg, rpm, combustion, dtd, sh, pp, out):
+def ion_kernel(theta, pres, temp, gamma, noise, spark_deg, rpm, combustion, dtd, sh, pp, out):
     """The phases of one cycle on ``theta`` into ``out`` (5, n): ignition, flame
     front, post flame, noise and their sum. Returns (T_m, p_m, its angle, weak)."""
     n = len(theta)
@@ -477,7 +477,7 @@ def _run_kernel(theta_deg, pressure_pa, temperature_k, gamma, ignition_deg, rpm,
                    shape.tm_jitter_k, shape.pf_weak_u, shape.pf_weak_gain, shape.ring_gain),
                   dtype=float)  # in the order of _SHAPE_FIELDS
     out = np.empty((5, len(theta)))
-    info = _ion_kernel(theta, np.asarray(pressure_pa, dtype=float),
+    info = ion_kernel(theta, np.asarray(pressure_pa, dtype=float),
                        np.asarray(temperature_k, dtype=float), np.asarray(gamma, dtype=float),
                        np.asarray(shape.noise, dtype=float) if with_noise else _NO_NOISE,
                        float(ignition_deg) if spark else math.nan, float(rpm), combustion,

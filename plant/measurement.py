@@ -19,24 +19,24 @@ from plant.engine import Cycle
 from plant.ion import (
     DEFAULT_ION_PARAMS,
     IonModelParams,
-    _ion_kernel,
     draw_ion_shape,
     draw_shape_vector,
     ion_current_ua,
+    ion_kernel,
     kernel_flags,
     pack_params,
 )
 from plant.sensors import (
     PressureSensorParams,
-    _checked_step,
-    _measure,
-    _uniform_grid,
+    checked_step,
+    measure_kernel,
     measure_pressure,
     sensor_normals,
     sensor_offset_pa,
+    uniform_grid_step,
 )
 
-PA_PER_UNIT = {"bar": 1e5, "kPa": 1e3, "Pa": 1.0, "uA": 1.0}
+SI_PER_UNIT = {"bar": 1e5, "kPa": 1e3, "Pa": 1.0, "uA": 1.0}
 
 
 @functools.cache
@@ -51,7 +51,7 @@ def adc_scales_from_dbc() -> dict[str, AdcScale]:
         spec = contract.buffer(kind, classic=False)
         header = {spec.codec.mux.name, spec.codec.cylinder.name, spec.codec.cycle.name}
         unit = next(s.unit for s in spec.message.signals if s.name not in header)
-        to_si = PA_PER_UNIT[unit]
+        to_si = SI_PER_UNIT[unit]
         scales[kind] = AdcScale(lsb=factor * to_si, offset=offset * to_si,
                                 bits=int(max_count).bit_length())
         angles = spec.angles()
@@ -127,21 +127,21 @@ def _daq_chain(theta, p, temp, gamma, daq_theta, ion_noise, spark_deg, rpm, comb
     interp_into(daq_theta, theta, temp, temp_daq)
     interp_into(daq_theta, theta, gamma, gamma_daq)
     comps = np.empty((5, n))
-    _ion_kernel(daq_theta, p_daq, temp_daq, gamma_daq, ion_noise, spark_deg, rpm, combustion,
+    ion_kernel(daq_theta, p_daq, temp_daq, gamma_daq, ion_noise, spark_deg, rpm, combustion,
                 dtd, sh, pp, comps)
     for k in range(n):  # the ion-sense circuit's DC offset (plant.ion_sense)
         ion[k] = comps[4, k] + ion_offset_ua
     tau_c_s = chain[_C_TAU]
     step = math.nan
     if not math.isnan(tau_c_s):
-        step = _uniform_grid(theta)
+        step = uniform_grid_step(theta)
         if math.isnan(step):
             return _GRID, ion, ion_counts, p_meas, p_counts
     fine = np.empty(len(p))
     noise = np.empty(len(p))  # draw_sensor's noise: noise_std * z[1:]
     for k in range(len(p)):
         noise[k] = chain[_C_NOISE_STD] * sensor_z[k + 1]
-    _measure(theta, p, step, rpm, tau_c_s, chain[_C_GAIN], offset_pa, noise, fine)
+    measure_kernel(theta, p, step, rpm, tau_c_s, chain[_C_GAIN], offset_pa, noise, fine)
     interp_into(daq_theta, theta, fine, p_meas)
     if not _counts(ion, chain[_C_ION_LSB], chain[_C_ION_OFFSET], chain[_C_ION_MAX], ion_counts):
         return _ION_NAN, ion, ion_counts, p_meas, p_counts
@@ -235,7 +235,7 @@ def _raise(status: int, theta: np.ndarray) -> None:
     if status == _WINDOW:
         sample(theta, theta)  # raises the DAQ's message
     elif status == _GRID:
-        _checked_step(theta)  # raises the sensor's message
+        checked_step(theta)  # raises the sensor's message
     raise ValueError("cannot convert NaN to ADC counts")
 
 

@@ -246,6 +246,8 @@ class ModelLimits:
 
 
 LIMITS = ModelLimits()
+#: The mass fractions burned whose crank angles describe a combustion (10, 45, 50, 85 %).
+MFB_LEVELS = (0.10, 0.45, 0.50, 0.85)
 #: The floor of a drawn burn angle, deg: cycle-to-cycle variation never makes a phase shorter.
 MIN_BURN_ANGLE_DEG = 3.0
 

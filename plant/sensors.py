@@ -93,7 +93,7 @@ def leak_reference_pa(theta_deg: np.ndarray, pressure_pa: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def _uniform_grid(th):
+def uniform_grid_step(th):
     """The step of a uniform grid of >= 2 points, NaN if it is not one."""
     if len(th) < 2:
         return math.nan
@@ -125,8 +125,8 @@ def _drift(th, p, step, rpm, tau_c_s, z0, with_z0, out):
         out[k] = z - z0
 
 
-def _checked_step(th: np.ndarray) -> float:
-    step = _uniform_grid(th)
+def checked_step(th: np.ndarray) -> float:
+    step = uniform_grid_step(th)
     if math.isnan(step):
         raise ValueError("leakage_drift_pa needs a uniform crank-angle grid of >= 2 points")
     return step
@@ -143,7 +143,7 @@ def leakage_drift_pa(theta_deg: np.ndarray, pressure_pa: np.ndarray, rpm: float,
     """
     th = np.asarray(theta_deg, dtype=float)
     p = np.asarray(pressure_pa, dtype=float)
-    step = _checked_step(th)
+    step = checked_step(th)
     out = np.empty_like(p)
     _drift(th, p, step, float(rpm), float(tau_c_s), 0.0 if z0_pa is None else float(z0_pa),
            z0_pa is not None, out)
@@ -151,7 +151,7 @@ def leakage_drift_pa(theta_deg: np.ndarray, pressure_pa: np.ndarray, rpm: float,
 
 
 @njit(cache=True)
-def _measure(th, p, step, rpm, tau_c_s, gain, offset, noise, out):
+def measure_kernel(th, p, step, rpm, tau_c_s, gain, offset, noise, out):
     """p_m = C (p - Delta p) + p_0 + noise; tau_c NaN: no leakage, noise empty: none."""
     if not math.isnan(tau_c_s):
         _drift(th, p, step, rpm, tau_c_s, 0.0, False, out)
@@ -190,8 +190,8 @@ def measure_pressure(theta_deg: np.ndarray, pressure_pa: np.ndarray, rpm: float,
         noise = np.asarray(draws.noise_pa, dtype=float)
     th = np.asarray(theta_deg, dtype=float)
     leaking = params.tau_c_s is not None
-    step = _checked_step(th) if leaking else math.nan
+    step = checked_step(th) if leaking else math.nan
     out = np.empty_like(p)
-    _measure(th, p, step, float(rpm), float(params.tau_c_s) if leaking else math.nan,
+    measure_kernel(th, p, step, float(rpm), float(params.tau_c_s) if leaking else math.nan,
              float(params.gain), float(draws.offset_pa), noise, out)
     return out

@@ -36,14 +36,19 @@ REAL_TIME_GUEST_START_MAX_S = 1.8
 
 @pytest.fixture(scope="session")
 def interpreter_start_s() -> float:
-    """Seconds a bare interpreter takes to start and import json and csv here."""
+    """Seconds a bare interpreter takes to start and import json and csv here: the
+    median of three starts (one start alone once read a slow guest as a quick one)."""
+    import statistics
     import subprocess
     import sys
     import time
 
-    t0 = time.monotonic()
-    subprocess.run([sys.executable, "-c", "import json, csv"], check=True, timeout=120)
-    return time.monotonic() - t0
+    def once() -> float:
+        t0 = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import json, csv"], check=True, timeout=120)
+        return time.monotonic() - t0
+
+    return statistics.median(once() for _ in range(3))
 
 
 @pytest.fixture

@@ -32,6 +32,36 @@ def test_no_public_name_is_defined_twice():
     assert twice == {}
 
 
+def test_no_public_constant_is_defined_twice():
+    """One place for each fact: a module-level constant (an UPPER_CASE name) is assigned
+    in one module and imported by the others (MFB_LEVELS was written twice, two
+    PA_PER_UNIT tables meant different things)."""
+    where: dict[str, list[str]] = {}
+    for module, path in _modules():
+        for node in ast.parse(path.read_text()).body:
+            targets = (node.targets if isinstance(node, ast.Assign)
+                       else [node.target] if isinstance(node, ast.AnnAssign) else [])
+            for target in targets:
+                if (isinstance(target, ast.Name) and target.id.isupper()
+                        and not target.id.startswith("_")):
+                    where.setdefault(target.id, []).append(module)
+    twice = {name: mods for name, mods in where.items() if len(mods) > 1}
+    assert twice == {}
+
+
+def test_no_module_imports_another_ones_private_names():
+    """``from x import _y`` reaches into another module's insides (trim_calibration did,
+    into the efficiency study): a name used across modules is public."""
+    reached = []
+    for module, path in _modules():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                reached += [f"{module}: from {node.module} import {a.name}"
+                            for a in node.names
+                            if a.name.startswith("_") and not a.name.startswith("__")]
+    assert reached == []
+
+
 def _resolves(module: str, ref: str) -> bool:
     parts = ref.split(".")
     here = importlib.import_module(module)

@@ -198,7 +198,8 @@ def test_normalised_is_the_thesis_law_with_c_equal_g_over_k():
 
 
 def test_reference_map_lookup_is_bilinear_clamped_and_anchored():
-    from pc_host.reference_map import ANCHOR_MAP_KPA, ANCHOR_RPM, DEFAULT, MBT_PPP_DEG, RPM
+    from pc_host.reference_map import ANCHOR_MAP_KPA, ANCHOR_RPM, MBT_PPP_DEG, RPM
+    from pc_host.reference_map import DEFAULT_REFERENCE_MAP as DEFAULT
 
     assert DEFAULT.lookup(RPM[2], 30.0) == MBT_PPP_DEG[0][2]
     assert DEFAULT.lookup(ANCHOR_RPM, ANCHOR_MAP_KPA) == pytest.approx(16.13)
@@ -213,7 +214,7 @@ def test_reference_map_lookup_is_bilinear_clamped_and_anchored():
 
 def test_reference_map_table_is_the_plants_mbt_ppp():
     from ionspark.studies.reference_map import reference_map_from_mbt
-    from pc_host.reference_map import DEFAULT
+    from pc_host.reference_map import DEFAULT_REFERENCE_MAP as DEFAULT
 
     fresh = reference_map_from_mbt(rpm=(1500.0, 4000.0), map_kpa=(55.0,))
     for rpm, ppp in zip((1500.0, 4000.0), fresh.ppp_deg[0], strict=True):
@@ -227,7 +228,7 @@ def test_mapped_is_scheduled_at_the_anchor_and_follows_the_map_elsewhere():
         u = ControlInput(1, n, 16.0 + rng.normal(0, 2), True, 16.0, 0.0, 1500.0, 55.0)
         assert m.update(u) == s.update(u)
     # speed 4500 rpm: the reference moves ~3.1 deg earlier, fed forward as more advance
-    from pc_host.reference_map import DEFAULT
+    from pc_host.reference_map import DEFAULT_REFERENCE_MAP as DEFAULT
 
     shift = DEFAULT.shift(4500.0, 55.0)
     assert -3.5 < shift < -2.5

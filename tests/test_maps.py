@@ -7,8 +7,8 @@ from scipy.interpolate import RegularGridInterpolator
 
 from dbc.maps import bilinear, bilinear_weights, grid_cell
 from ecu.base_map import BaseMap
-from pc_host.reference_map import DEFAULT as REFERENCE
-from pc_host.thermal_trim import DEFAULT as TRIM
+from pc_host.reference_map import DEFAULT_REFERENCE_MAP as REFERENCE
+from pc_host.thermal_trim import DEFAULT_TRIM as TRIM
 
 
 def _scipy(rows, cols, table, r, c):

@@ -97,7 +97,7 @@ def test_the_launcher_accounts_for_a_cycle_no_recorder_heard(tmp_path):
     rows = recording.read_table(tmp_path / "cycles.csv")
     assert [int(r["cycle"]) for r in rows] == [0, 1, 2, 3]
     summary = {"recording": rec}
-    assert ionspark.lab.summary._lacking(summary) == (
+    assert ionspark.lab.summary.lacking_data(summary) == (
         "1 of 4 cylinder-cycles lack data: 1 not recorded (cycles 2)")
 
 

@@ -121,10 +121,10 @@ def test_study_reproduces_the_known_losses(small):
 
 
 def test_fixed_spark_at_mbt_beats_every_other_fixed_spark_on_the_same_draws():
-    from ionspark.studies.efficiency import _engine, fixed_spark_works
+    from ionspark.studies.efficiency import fixed_spark_works, study_engine
 
     cfg = StudyConfig(cycles=60, warmup=0)
-    engine = Disturbance().apply(_engine(cfg))
+    engine = Disturbance().apply(study_engine(cfg))
     sa = nominal_mbt(cfg).spark_advance_deg
     at_mbt = fixed_spark_works(cfg, engine, sa, 0)
     assert np.array_equal(at_mbt, fixed_spark_works(cfg, engine, sa, 0))

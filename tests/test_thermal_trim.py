@@ -11,8 +11,8 @@ import pytest
 
 from ionspark.studies.efficiency import StudyConfig, efficiency
 from pc_host.controller import ControlInput, get_controller
+from pc_host.thermal_trim import DEFAULT_TRIM as DEFAULT
 from pc_host.thermal_trim import (
-    DEFAULT,
     FLOOR_UA,
     LATE_FROM_DEG,
     ReferenceTrim,
@@ -338,7 +338,7 @@ def test_the_trim_loads_nothing_heavy_on_the_hosts_answer_path():
     code = (
         "import sys, numpy as np\n"
         "from pc_host.controller import ControlInput, get_controller\n"
-        "from pc_host.thermal_trim import DEFAULT\n"
+        "from pc_host.thermal_trim import DEFAULT_TRIM as DEFAULT\n"
         "f0 = DEFAULT.at(1500.0, 55.0).f0\n"
         "a = get_controller('adaptive')\n"
         "for n in range(200):\n"

@@ -139,7 +139,7 @@ def check_bus_capacity(sc, configs: dict, cfg: dict, classic: bool) -> None:
         raise LaunchError(problem)
 
 
-def _describe(cfg: dict) -> str:
+def describe_bus(cfg: dict) -> str:
     return (f"{cfg['interface']} {cfg.get('channel', '(its default channel)')}"
             + ("" if cfg.get("fd", True) else " (classic)"))
 

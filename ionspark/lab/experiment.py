@@ -5,12 +5,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from ionspark.lab.buses import _describe, bus_config, check_bus_capacity, open_bus
+from ionspark.lab.buses import bus_config, check_bus_capacity, describe_bus, open_bus
 from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.options import RunOptions
 from ionspark.lab.spawn import default_spawn
-from ionspark.lab.summary import _lacking, write_results
+from ionspark.lab.summary import lacking_data, write_results
 from ionspark.lab.supervise import run_processes
 from ionspark.lab.threads import run_threads
 
@@ -47,8 +47,8 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
         check_writable("--status", Path(args.status))  # before the run, not after an hour
     if not args.quiet:
         where = ("virtual bus, nodes as threads" if virtual
-                 else f"{_describe(cfg)}, nodes as threads sharing one connection"
-                 if spawn == "threads" else f"{_describe(cfg)}, nodes as processes ({spawn})")
+                 else f"{describe_bus(cfg)}, nodes as threads sharing one connection"
+                 if spawn == "threads" else f"{describe_bus(cfg)}, nodes as processes ({spawn})")
         print(f"ionspark run: {sc.name} ({sc.pace}, {sc.cycles} cycles x "
               f"{configs['plant'].cylinders} cylinder(s)) on {where} -> {out_dir}",
               file=sys.stderr)
@@ -88,5 +88,5 @@ def incomplete_reason(summary: dict) -> str:
     """Why a run whose summary says ``complete: false`` is not whole, in one line."""
     why = "; ".join([f"{k}: {v}" for k, v in summary["errors"].items()]
                     + list(summary["incomplete"].values())
-                    + ([lacking] if (lacking := _lacking(summary)) else []))
+                    + ([lacking] if (lacking := lacking_data(summary)) else []))
     return why or "the plant did not finish"

@@ -134,7 +134,7 @@ class RunStatus:
             self.file = None
 
 
-def _progress_from_file(out_dir: Path) -> int:
+def progress_from_file(out_dir: Path) -> int:
     try:
         return int((out_dir / "plant.progress").read_text() or 0)
     except (OSError, ValueError):

@@ -187,7 +187,7 @@ def write_results(summary: dict, out_dir: Path, plots: bool) -> None:
         plot_experiment(out_dir / "cycles.csv", out_dir, title=summary["scenario"])
 
 
-def _lacking(summary: dict) -> str:
+def lacking_data(summary: dict) -> str:
     """What cycles.csv lacks, in a few words (empty: nothing)."""
     rec = summary.get("recording") or {}
     if not rec.get("rows_incomplete"):

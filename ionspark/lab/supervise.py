@@ -17,7 +17,7 @@ from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.nodes import warm_up_nodes
 from ionspark.lab.options import RESTARTABLE, ROLES, RunOptions
-from ionspark.lab.progress import Progress, _progress_from_file
+from ionspark.lab.progress import Progress, progress_from_file
 from ionspark.lab.spawn import NODE_FILES, default_spawn, start_node
 from ionspark.lab.summary import account_recordings, summarise
 
@@ -232,7 +232,7 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
             while failure is None:
                 time.sleep(0.1)
                 now = time.monotonic()
-                done = max(done, _progress_from_file(out_dir))
+                done = max(done, progress_from_file(out_dir))
                 bar.update(done)
                 for role in ROLES:
                     inst = nodes.current(role)
@@ -272,7 +272,7 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
             failure = "interrupted"
         finally:
             nodes.stop_all()
-    done = max(done, _progress_from_file(out_dir))
+    done = max(done, progress_from_file(out_dir))
     bar.close(done)
     wall = time.monotonic() - t0
     summaries, errors = {}, {}

@@ -116,14 +116,11 @@ class OfflineLoop:
 
 
 # ------------------------------------------------------------------ one condition
-def _engine(cfg: StudyConfig):
+def study_engine(cfg: StudyConfig):
     from plant.engine import EngineConfig
 
     return EngineConfig.from_preset(cfg.preset).with_operating_point(cfg.rpm, cfg.map_kpa)
 
-
-def _deterministic(engine):
-    return engine.deterministic()
 
 
 def nominal_mbt(cfg: StudyConfig, anchor: bool = False):
@@ -134,7 +131,7 @@ def nominal_mbt(cfg: StudyConfig, anchor: bool = False):
 
     if anchor:
         cfg = replace(cfg, rpm=ANCHOR_RPM, map_kpa=ANCHOR_MAP_KPA)
-    return mbt(_deterministic(_engine(cfg)))
+    return mbt(study_engine(cfg).deterministic())
 
 
 def _seeds(cfg: StudyConfig, row: int) -> list[np.random.SeedSequence]:
@@ -223,8 +220,8 @@ def paired_se_pct(work: np.ndarray, work_mbt: np.ndarray, batches: int = 10) -> 
 def study_row(cfg: StudyConfig, dist: Disturbance, ppp_ref: float, row: int) -> dict:
     from plant.engine import mbt
 
-    engine = dist.apply(_engine(cfg))
-    best = mbt(_deterministic(engine))
+    engine = dist.apply(study_engine(cfg))
+    best = mbt(engine.deterministic())
     loop = closed_loop_run(cfg, engine, ppp_ref, row)
     w_mbt = fixed_spark_works(cfg, engine, best.spark_advance_deg, row)
     sa_open = open_loop_spark(cfg, engine)
@@ -271,7 +268,7 @@ def loss_curves(cfg: StudyConfig) -> list[dict]:
     ecu = EcuConfig()
     curves = []
     for dist in cfg.grid():
-        engine = _deterministic(dist.apply(_engine(cfg)))
+        engine = dist.apply(study_engine(cfg)).deterministic()
         best = mbt(engine)
         lo, hi = CALIBRATION_SPAN_DEG
         res = sweep(engine, best.spark_advance_deg + np.arange(lo, hi + 0.5, 1.0))

@@ -18,8 +18,9 @@ import numpy as np  # noqa: E402
 from ionspark.results.figure_io import save_figure  # noqa: E402
 
 DPI = 90
-PANELS = (("theta_ig_deg", "MBT ignition θ_ig [° ATDC]"), ("ppp_deg", "PPP at MBT [° ATDC]"),
-          ("mfb45_deg", "θ45 % at MBT [° ATDC]"), ("mfb50_deg", "θ50 % at MBT [° ATDC]"))
+DESCRIPTOR_PANELS = (("theta_ig_deg", "MBT ignition θ_ig [° ATDC]"),
+                     ("ppp_deg", "PPP at MBT [° ATDC]"),
+                     ("mfb45_deg", "θ45 % at MBT [° ATDC]"), ("mfb50_deg", "θ50 % at MBT [° ATDC]"))
 X_LABELS = {"dtd": "Δθd [°]", "dtb": "Δθb [°]", "dtd_dtb": "Δθd [°] (Δθb by eq. 8)",
             "c1": "C1", "c2": "C2", "vcr": "V_cr [% of V_c]", "qin": "Q_in [J]",
             "gamma300": "γ300"}
@@ -38,7 +39,7 @@ def plot_grid(grid: dict, title: str, path: Path) -> Path:
     """Figs. 20-21, 23-24 (x Δθb, lines Δθd) or 25-27 (x eq. 8, lines C1):
     the four descriptors at MBT, one line per value of the second parameter."""
     fig, axes = plt.subplots(2, 2, figsize=(8.5, 6.4), sharex=True)
-    for ax, (key, label) in zip(axes.flat, PANELS, strict=True):
+    for ax, (key, label) in zip(axes.flat, DESCRIPTOR_PANELS, strict=True):
         for line in grid["lines"]:
             ax.plot(line["values"], _column(line["at_mbt"], key), "o-", ms=2.5, lw=1,
                     label=LINE_LABELS[grid["line"]].format(line["line_value"]))
@@ -54,7 +55,7 @@ def plot_grid(grid: dict, title: str, path: Path) -> Path:
 def plot_c2_vcr(grid: dict, path: Path) -> Path:
     """Fig. 28: PPP (and θ45 %) at MBT against C2, one line per crevice volume."""
     fig, axes = plt.subplots(1, 2, figsize=(8.5, 3.4), sharex=True)
-    for ax, (key, label) in zip(axes, (PANELS[1], PANELS[2]), strict=True):
+    for ax, (key, label) in zip(axes, (DESCRIPTOR_PANELS[1], DESCRIPTOR_PANELS[2]), strict=True):
         for line in grid["lines"]:
             ax.plot(line["values"], _column(line["at_mbt"], key), "o-", ms=2.5, lw=1,
                     label=LINE_LABELS["vcr"].format(line["line_value"]))
@@ -71,7 +72,7 @@ def plot_rows(rows: list[dict], path: Path) -> Path:
     descriptor's value at the parameter's first value subtracted so the spans compare."""
     fig, axes = plt.subplots(2, 4, figsize=(11, 5.2))
     for ax, row in zip(axes.flat, rows, strict=True):
-        for key, label in PANELS:
+        for key, label in DESCRIPTOR_PANELS:
             y = _column(row["at_mbt"], key)
             ax.plot(row["values"], y - y[0], lw=1.2, label=label.split(" [")[0])
         ax.set_xlabel(X_LABELS[row["parameter"]], fontsize=8)

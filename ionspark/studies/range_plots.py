@@ -19,7 +19,7 @@ from ionspark.studies.range_goals import GOAL_TEXT
 ERROR_SPAN_DEG = 3.0  # colour range of the PPP error panel, +- deg (six goal widths)
 COLOUR_SPAN_MIN = {"false_misfire_share": 2.0, "sa_sd_deg": 2.0}  # twice the goals
 #: per panel: row key, title, unit scale, text format, colour map, goal key (None: no goal)
-PANELS = (
+RANGE_PANELS = (
     ("ok_share", "usable (ok) estimates [%]", 100.0, "{:.0f}", "viridis", "ok_share"),
     ("false_misfire_share", "false misfires [%]", 100.0, "{:.1f}", "magma_r",
      "false_misfire_share"),
@@ -143,7 +143,7 @@ def plot_range(res: dict, out_dir) -> Path:
     from ionspark.results.figure_io import save_figure
 
     fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
-    for ax, panel in zip(axes.flat, PANELS, strict=False):
+    for ax, panel in zip(axes.flat, RANGE_PANELS, strict=False):
         _panel(fig, ax, res, *panel)
     _verdict_panel(axes.flat[-1], res)
     p, c = res["protocol"], res["counts"]

@@ -22,7 +22,7 @@ the nominal engine, which defines "no trim".
 
 ``ionspark study trim-calibration --write-package`` calibrates every grid point
 (about 5 minutes on two cores) and writes the package's
-``pc_host/data/thermal_trim.json``, which :data:`pc_host.thermal_trim.DEFAULT`
+``pc_host/data/thermal_trim.json``, which :data:`pc_host.thermal_trim.DEFAULT_TRIM`
 loads; ``--out FILE`` writes another file.
 """
 
@@ -47,10 +47,10 @@ def held_cycles(cfg, dist, ppp_ref: float, key: int, cycles: int | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Per ok cycle after warm-up, with the loop holding ``ppp_ref``: the
     thermal features (n x 2) and the PPP estimate (n)."""
-    from ionspark.studies.efficiency import _engine, closed_loop_run
+    from ionspark.studies.efficiency import closed_loop_run, study_engine
 
     cfg = replace(cfg, controller="scheduled", cycles=cfg.cycles if cycles is None else cycles)
-    run = closed_loop_run(cfg, dist.apply(_engine(cfg)),
+    run = closed_loop_run(cfg, dist.apply(study_engine(cfg)),
                           ppp_ref, key, seeds=np.random.SeedSequence([SEED, key]).spawn(2))
     win = slice(cfg.warmup, None)
     ok = run["ok"][win]
@@ -67,13 +67,13 @@ def collect(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
     live observer averages gives the least-squares predictor *for that scatter*
     (gains shrunk as they should be; ``TrimPoint.trim`` shrinks them further
     while fewer cycles are in)."""
-    from ionspark.studies.efficiency import Disturbance, StudyConfig, _deterministic, _engine
+    from ionspark.studies.efficiency import Disturbance, StudyConfig, study_engine
     from pc_host.thermal_trim import TrimCalibration, TrimPoint, feature_level
     from plant.engine import mbt
 
     cycles = TrimCalibration.window if cycles is None else cycles
     cfg = StudyConfig(cycles=cycles, warmup=warmup, rpm=rpm, map_kpa=map_kpa)
-    r0 = mbt(_deterministic(_engine(cfg))).ppp_deg
+    r0 = mbt(study_engine(cfg).deterministic()).ppp_deg
     f_nom, p_nom = held_cycles(cfg, Disturbance(), r0, 0, slope_cycles)
     f_lo, p_lo = held_cycles(cfg, Disturbance(), r0 - SLOPE_SPAN_DEG, 1, slope_cycles)
     f_hi, p_hi = held_cycles(cfg, Disturbance(), r0 + SLOPE_SPAN_DEG, 2, slope_cycles)
@@ -83,7 +83,7 @@ def collect(cycles: int | None = None, warmup: int = 100, repeats: int = 3,
     rows, dy, dd, engine = [], [], [], []
     for k, (w, b, c) in enumerate(itertools.product(CAL_WATER, CAL_BURN, CAL_C1)):
         dist = Disturbance(w, b, c)
-        best = mbt(_deterministic(dist.apply(_engine(cfg))))
+        best = mbt(dist.apply(study_engine(cfg)).deterministic())
         for rep in range(repeats):
             f, p = held_cycles(cfg, dist, r0, 100 + repeats * k + rep)
             dy.append(best.ppp_deg - r0)
