@@ -22,14 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (box, layer row from the top); a module belongs to the longest box name it starts with
 BOXES = {
     "ionspark.cli": 0,
-    "ionspark.api": 1, "ionspark.lab": 1, "ionspark.studies": 1, "ionspark.results": 1,
-    "ionspark (scenario, test cell, recorder)": 1,
-    "plant": 2, "ecu": 2, "pc_host": 2,
-    "dbc": 3,
+    "ionspark.api": 1,
+    "ionspark.lab": 2, "ionspark.studies": 2, "ionspark.results": 2,
+    "ionspark (scenario, test cell, recorder)": 2,
+    "plant": 3, "ecu": 3, "pc_host": 3,
+    "dbc": 4,
 }
 CELL = ("ionspark.scenario", "ionspark.testcell", "ionspark.recorder", "ionspark.recording",
         "ionspark.jsonable")
-LAYER_NAMES = ("command line", "system", "nodes", "CAN contract")
+LAYER_NAMES = ("command line", "Python API", "system", "nodes", "CAN contract")
 
 
 def box_of(module: str) -> str | None:
@@ -60,7 +61,7 @@ def main(path: Path = ROOT / "docs" / "figures" / "import_graph.png") -> Path:
     for row, boxes in rows.items():
         for i, box in enumerate(boxes):
             pos[box] = ((i + 0.5) / len(boxes), 1.0 - row / (len(rows) - 0.5))
-    fig, ax = plt.subplots(figsize=(12, 6.5))
+    fig, ax = plt.subplots(figsize=(12, 7.5))
     for (a, b), n in count.items():
         (x0, y0), (x1, y1) = pos[a], pos[b]
         ax.annotate("", xy=(x1, y1 + 0.05), xytext=(x0, y0 - 0.05),
@@ -68,7 +69,7 @@ def main(path: Path = ROOT / "docs" / "figures" / "import_graph.png") -> Path:
                                 "lw": 0.6 + 0.25 * n ** 0.5, "shrinkA": 4, "shrinkB": 4,
                                 "connectionstyle": "arc3,rad=0.08"})
         ax.text(0.5 * (x0 + x1) + 0.01, 0.5 * (y0 + y1), str(n), fontsize=7, color="0.3")
-    colours = ("#f4d03f", "#aed6f1", "#abebc6", "#f5b7b1")
+    colours = ("#f4d03f", "#f9e79f", "#aed6f1", "#abebc6", "#f5b7b1")
     for box, (x, y) in pos.items():
         ax.text(x, y, box.replace("ionspark (", "ionspark\n("), ha="center", va="center",
                 fontsize=9, bbox={"boxstyle": "round,pad=0.5", "fc": colours[BOXES[box]],
