@@ -186,9 +186,13 @@ def test_host_killed_and_restarted_ecu_falls_back_and_loop_closes_again(vcan_cha
     6 cycles (watchdog_cycles + 1) after its last correction, 19-32 fallback cycles on
     the base map of which 0-3 misfired (sparks that missed their latch in the loaded
     guest, as elsewhere in the run), closed loop again 1-4 cycles after the new host's
-    first answer, mean PPP of the last 30 cycles 15.2-16.4 deg (reference 16).
+    first answer, mean PPP of the last 30 cycles 15.2-16.4 deg (reference 16). How long
+    the host is away is the machine's: in CI's guest within the whole suite it was 30 to
+    56 cycles (the restart delay and the new host's start share the one CPU with the
+    running nodes), so the run is 160 cycles, leaving the loop 55 to settle after any of
+    those.
     """
-    cycles, kill_at = 130, 36
+    cycles, kill_at = 160, 36
     out = tmp_path / "out"
     killer = when_plant_reaches(out, kill_at, lambda: kill(out, "host"))
     # down for longer than the dead-peer time, so that the ECU also counts it lost
