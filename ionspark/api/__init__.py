@@ -26,31 +26,20 @@ unknown keyword a ``TypeError`` naming it.
 
 from __future__ import annotations
 
-from ionspark.api.engine import SimulatedCycle, estimate, estimator_names, simulate_cycle
-from ionspark.api.experiment import (
-    IncompleteRun,
-    LoopWarning,
-    Result,
-    run_experiment,
-    scenario_names,
-)
-from ionspark.api.studies import study_descriptors, study_efficiency, study_range
-from ionspark.lab.errors import LaunchError
-from ionspark.scenario import ScenarioError
-
-__all__ = [
-    "IncompleteRun",
-    "LaunchError",
-    "LoopWarning",
-    "Result",
-    "ScenarioError",
-    "SimulatedCycle",
-    "estimate",
-    "estimator_names",
-    "run_experiment",
-    "scenario_names",
-    "simulate_cycle",
-    "study_descriptors",
-    "study_efficiency",
-    "study_range",
-]
+# re-exports (``import x as x``): the names ionspark exports lazily, whose list is
+# written once, in ionspark/__init__.py
+from ionspark import __all__ as __all__
+from ionspark.api.engine import SimulatedCycle as SimulatedCycle
+from ionspark.api.engine import estimate as estimate
+from ionspark.api.engine import estimator_names as estimator_names
+from ionspark.api.engine import simulate_cycle as simulate_cycle
+from ionspark.api.experiment import IncompleteRun as IncompleteRun
+from ionspark.api.experiment import LoopWarning as LoopWarning
+from ionspark.api.experiment import Result as Result
+from ionspark.api.experiment import run_experiment as run_experiment
+from ionspark.api.experiment import scenario_names as scenario_names
+from ionspark.api.studies import study_descriptors as study_descriptors
+from ionspark.api.studies import study_efficiency as study_efficiency
+from ionspark.api.studies import study_range as study_range
+from ionspark.lab.errors import LaunchError as LaunchError
+from ionspark.scenario import ScenarioError as ScenarioError
