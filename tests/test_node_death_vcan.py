@@ -235,10 +235,12 @@ def test_host_killed_and_restarted_ecu_falls_back_and_loop_closes_again(vcan_cha
     assert plant["misfires"] == plant["spark_missing"], why(summary)
     assert ecu["fallback_cycles"] >= len(fallback), why(summary)
     assert ecu["peers"]["Host"]["lost"] == 1 and ecu["peers"]["Host"]["returned"] == 1
-    # the restarted host's counters: accepted after a resync
+    # the restarted host's counters: accepted after a resync, at most a couple rejected
+    # (none when the old host's last counter happened to leave the new one's 0 inside the
+    # window: how many corrections it sent before the kill is the machine's timing)
     faults = ecu["faults"]["by_message"].get("HostCorrection", {})
     rejected = sum(faults.get(k, 0) for k in ("stale_counter", "repeated_counter", "bad_crc"))
-    assert 1 <= rejected <= 2, faults
+    assert rejected <= 2, faults
     assert closed - back <= 10, (back, closed)
     assert closed <= cycles - 55, f"closed loop again only at {closed}: no time to settle"
     tail = [r for r in rows[-30:] if r["misfire"] == "0"]
