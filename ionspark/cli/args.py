@@ -36,16 +36,13 @@ def finite_float(text: str) -> float:
 
 
 def check_output_file(option: str, given, target=None) -> None:
-    """Refuse, before the work, an output the command could not write: ``target``
-    (default ``given``, the path as the user gave it to ``option``) is a directory,
-    or the directory it goes in does not exist."""
-    from pathlib import Path
+    """Refuse, before the work, an output the command could not write
+    (:func:`ionspark.lab.errors.output_problem`)."""
+    from ionspark.lab.errors import output_problem
 
-    target = Path(given if target is None else target)
-    if target.is_dir():
-        raise UsageError(f"{option} {given}: {target} is a directory")
-    if not target.parent.is_dir():
-        raise UsageError(f"{option} {given}: no directory {target.parent}")
+    problem = output_problem(option, given, target)
+    if problem:
+        raise UsageError(problem)
 
 
 def _int(text: str) -> int:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ionspark.lab.buses import bus_config, check_bus_capacity, describe_bus, open_bus
 from ionspark.lab.config import load_run
-from ionspark.lab.errors import LaunchError
+from ionspark.lab.errors import LaunchError, output_problem
 from ionspark.lab.options import RunOptions
 from ionspark.lab.spawn import default_spawn
 from ionspark.lab.summary import lacking_data, write_results
@@ -44,7 +44,9 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
         raise LaunchError("--status reads the nodes in this process: it needs them as "
                           "threads (the virtual bus, or --spawn threads)")
     if status:
-        check_writable("--status", Path(args.status))  # before the run, not after an hour
+        problem = output_problem("--status", args.status)  # before the run, not after an hour
+        if problem:
+            raise LaunchError(problem)
     if not args.quiet:
         where = ("virtual bus, nodes as threads" if virtual
                  else f"{describe_bus(cfg)}, nodes as threads sharing one connection"
@@ -74,14 +76,6 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
         summary = run_processes(args, sc, out_dir, not args.quiet, timeout, configs)
     write_results(summary, out_dir, plots=not args.no_plots and summary["cycles"] > 0)
     return summary, out_dir
-
-
-def check_writable(option: str, path: Path) -> None:
-    """Refuse, before the work, an output file that could not be written."""
-    if path.is_dir():
-        raise LaunchError(f"{option} {path}: {path} is a directory")
-    if not path.parent.is_dir():
-        raise LaunchError(f"{option} {path}: no directory {path.parent}")
 
 
 def incomplete_reason(summary: dict) -> str:

@@ -72,18 +72,8 @@ class RunOptions:
 
     @classmethod
     def from_namespace(cls, ns) -> RunOptions:
-        """The options an ``RunOptions`` (or any object) carries; the rest default."""
+        """The options an ``argparse.Namespace`` (or any object) carries; the rest default."""
         return cls(**{f.name: getattr(ns, f.name) for f in fields(cls) if hasattr(ns, f.name)})
-
-    @classmethod
-    def of(cls, scenario: str | None = None, **overrides) -> RunOptions:
-        """``RunOptions(scenario, **overrides)`` that names an unknown keyword in one line."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(overrides) - known)
-        if unknown:
-            raise TypeError(f"unknown run option(s) {', '.join(unknown)}; "
-                            f"known: {', '.join(sorted(known))}")
-        return cls(scenario=scenario, **overrides)
 
 
 def parse_restart(value: str | Iterable[str]) -> frozenset[str]:
