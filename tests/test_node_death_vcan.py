@@ -189,10 +189,11 @@ def test_host_killed_and_restarted_ecu_falls_back_and_loop_closes_again(vcan_cha
     first answer, mean PPP of the last 30 cycles 15.2-16.4 deg (reference 16). How long
     the host is away is the machine's: in CI's guest within the whole suite it was 30 to
     56 cycles (the restart delay and the new host's start share the one CPU with the
-    running nodes), so the run is 160 cycles, leaving the loop 55 to settle after any of
-    those.
+    running nodes), and the new host's answers came too late for the ECU for up to 14
+    cycles more while it warmed up, so the run is 180 cycles, leaving the loop 55 to
+    settle after any of those.
     """
-    cycles, kill_at = 160, 36
+    cycles, kill_at = 180, 36
     out = tmp_path / "out"
     killer = when_plant_reaches(out, kill_at, lambda: kill(out, "host"))
     # down for longer than the dead-peer time, so that the ECU also counts it lost
@@ -241,7 +242,12 @@ def test_host_killed_and_restarted_ecu_falls_back_and_loop_closes_again(vcan_cha
     faults = ecu["faults"]["by_message"].get("HostCorrection", {})
     rejected = sum(faults.get(k, 0) for k in ("stale_counter", "repeated_counter", "bad_crc"))
     assert rejected <= 2, faults
-    assert closed - back <= 10, (back, closed)
+    # The new host's first answers may come later than the next cycle's spark while its
+    # interpreter warms up in a one-CPU guest (a CI run saw 14 cycles of that): the ECU
+    # rejects an answer two cycles old, so the loop closes after the first in-time one.
+    # (a row's deadline_miss says whether the previous cycle's correction was in time)
+    in_time = next(k for k in range(back, cycles - 1) if rows[k + 1]["deadline_miss"] == "0")
+    assert closed - in_time <= 10, (back, in_time, closed)
     assert closed <= cycles - 55, f"closed loop again only at {closed}: no time to settle"
     tail = [r for r in rows[-30:] if r["misfire"] == "0"]
     assert sum(r["ecu_status"].startswith("closed_loop") for r in tail) >= 0.8 * len(tail)
@@ -251,8 +257,9 @@ def test_host_killed_and_restarted_ecu_falls_back_and_loop_closes_again(vcan_cha
     print(f"host killed at cycle {killed['at_cycle']}: {silent} cycles without it, first "
           f"fallback {first_fallback - last} cycles after its last answer, "
           f"{len(fallback)} fallback cycles, {len(fallback) - fired} of them misfired; "
-          f"E2E rejections {rejected} ({faults}), closed loop {closed - back} cycle(s) "
-          f"after its first answer, PPP of the last 30 cycles {ppp:.2f} deg; ECU deadline "
+          f"E2E rejections {rejected} ({faults}), first in-time answer {in_time - back} "
+          f"cycle(s) after its first, closed loop {closed - in_time} cycle(s) after that, "
+          f"PPP of the last 30 cycles {ppp:.2f} deg; ECU deadline "
           f"misses {ecu['deadline_misses']}, fallbacks {ecu['fallback_cycles']}, plant "
           f"misfires {plant['misfires']}, overruns {plant['realtime_overruns']}; "
           f"wall {wall:.1f} s")
@@ -288,7 +295,11 @@ def test_ecu_killed_the_plant_misfires_without_sparks_and_ends_cleanly(vcan_chan
     assert plant["misfires"] == plant["spark_missing"] == len(misfired), why(summary)
     late = sorted(misfired - set(no_spark))  # ... and so did sparks that missed the latch
     host = summary["nodes"]["host"]
-    assert host["status"].get("misfire", 0) == plant["misfires"], why(summary)
+    # each misfire is answered as one, unless its buffer came incomplete to the host (a
+    # segment the loaded one-CPU guest delivered too late: seen once in CI)
+    unread = host["status"].get("incomplete_buffer", 0)
+    assert unread <= 2, why(summary)
+    assert plant["misfires"] - unread <= host["status"].get("misfire", 0) <= plant["misfires"]
     assert plant["peers"]["ECU"]["lost"] >= 1 and plant["peers"]["ECU"]["gone"]
     assert host["peers"]["ECU"]["gone"]
     print(f"ECU killed at cycle {killed['at_cycle']}: {len(no_spark)} cycles without a "
