@@ -28,10 +28,9 @@ import csv
 import math
 from pathlib import Path
 
-import can
-
 from dbc import extend_cycle
 from dbc.runtime import NodeBase
+from ionspark.canlog import LogFile, can
 
 COLUMNS = (
     "cycle", "cylinder", "rpm", "map_kpa", "spark_advance_deg", "correction_deg",
@@ -40,6 +39,20 @@ COLUMNS = (
     "water_on", "controller_on", "estimate_status", "ecu_status", "deadline_miss",
     "misfire", "dtd_deg", "dtb_deg", "loop_state",
 )
+#: The table's columns decoded from one signal each: (message, signal). They are
+#: written to their signal's resolution (0.05 deg: two decimals), no float noise.
+COLUMN_SIGNALS = {
+    "rpm": ("EngineState", "EngineSpeed"), "map_kpa": ("EngineState", "ManifoldPressure"),
+    "spark_advance_deg": ("EcuSpark", "SparkAdvance"), "correction_deg": ("EcuSpark", "Correction"),
+    "ppp_ref_deg": ("TestCellCommand", "PppReference"),
+    "ppp_ref_used_deg": ("HostReference", "PppReferenceUsed"),
+    "reference_trim_deg": ("HostReference", "ReferenceTrim"),
+    "ppp_est_deg": ("HostCorrection", "PppEstimate"), "ppp_true_deg": ("PlantTruth", "PppTrue"),
+    "torque_nm": ("PlantTruth", "BrakeTorque"), "imep_bar": ("PlantTruth", "Imep"),
+    "mfb50_true_deg": ("PlantTruthBurn", "Mfb50"),
+    "dtd_deg": ("PlantTruthBurn", "FlameDevelopmentAngle"),
+    "dtb_deg": ("PlantTruthBurn", "RapidBurnAngle"),
+}
 ROW_REQUIRES = ("spark_advance_deg", "ppp_est_deg", "ppp_true_deg")
 #: Engine cycles behind the newest EngineState whose rows are still open (may still
 #: get frames). In lockstep every frame of a cycle comes before the next cycle's
@@ -67,7 +80,11 @@ class RecorderNode(NodeBase):
 
     def __init__(self, out_dir: str | Path | None, classic: bool = False, channel: str = "can0",
                  heartbeat_period_s: float = 0.1, drain_s: float = 0.2, pace: str = "lockstep",
-                 cylinders: tuple[int, ...] | None = None, open_cycles: int = OPEN_CYCLES):
+                 cylinders: tuple[int, ...] | None = None, open_cycles: int = OPEN_CYCLES,
+                 logs: tuple[str, ...] = ()):
+        """``channel``: the interface name the logs give the frames; ``logs``: file
+        names of more logs beside can.log, each in the format of its suffix
+        (:data:`ionspark.canlog.LOG_FORMATS`)."""
         # it decodes both bus variants: a log may mix FD and classic frames
         super().__init__(classic, heartbeat_period_s, rx_classic=None, pace=pace,
                          cylinders=cylinders)
@@ -87,12 +104,15 @@ class RecorderNode(NodeBase):
         self.drain_s = drain_s
         self._cycle_fields: dict[str, tuple[str, int] | None] = {}
         self._last: dict[int, int] = {}
-        self.log = None
+        self.logs: list[LogFile] = []  # can.log first
         self._csv = self._csv_writer = None
+        contract = self.rx.contract
+        self._decimals = {col: resolution_decimals(contract.message(m).get_signal_by_name(sig))
+                          for col, (m, sig) in COLUMN_SIGNALS.items()}
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            self._log_tmp = self.out_dir / "can.log.partial"
-            self.log = can.CanutilsLogWriter(str(self._log_tmp), channel=channel)
+            self.logs = [LogFile(self.out_dir / name, channel)
+                         for name in dict.fromkeys(("can.log", *logs))]
             self._csv_tmp = self.out_dir / "cycles.csv.partial"
             self._csv = open(self._csv_tmp, "w", newline="")  # noqa: SIM115 - closed in write
             self._csv_writer = csv.DictWriter(self._csv, fieldnames=COLUMNS,
@@ -116,8 +136,8 @@ class RecorderNode(NodeBase):
 
     def on_frame(self, msg: can.Message, now: float):
         self.frames += 1
-        if self.log is not None:
-            self.log.on_message_received(msg)
+        for log in self.logs:
+            log.write(msg)
         if not msg.is_extended_id and self.rx.contract.buffer_for_id(msg.arbitration_id):
             return []  # buffers are logged, not tabulated: no need to decode them
         rx = self.rx.check(msg)
@@ -249,7 +269,8 @@ class RecorderNode(NodeBase):
         self.written_rows += 1
         self._written_incomplete += any(k not in row for k in ROW_REQUIRES)
         if self._csv_writer is not None:
-            self._csv_writer.writerow({k: _fmt(row.get(k)) for k in COLUMNS})
+            self._csv_writer.writerow({k: _fmt(row.get(k), self._decimals.get(k, 4))
+                                       for k in COLUMNS})
 
     @property
     def rows(self) -> int:
@@ -262,12 +283,11 @@ class RecorderNode(NodeBase):
             if any(k not in r for k in ROW_REQUIRES))
 
     def write(self) -> None:
-        """Close can.log and cycles.csv (the rows still open written now), both
+        """Close the logs and cycles.csv (the rows still open written now), each
         renamed into place when whole."""
-        if self.log is not None:
-            self.log.stop()
-            self.log = None
-            self._log_tmp.replace(self.out_dir / "can.log")
+        for log in self.logs:
+            log.close()
+        self.logs = []
         if self._csv is None:
             return
         self._close_through(None)
@@ -290,9 +310,18 @@ def _differs(a: dict, b: dict) -> bool:
     return any(a[k] != b[k] for k in a if k not in ("Crc", "AliveCounter", "FromCycle"))
 
 
-def _fmt(v):
+def resolution_decimals(signal) -> int:
+    """Decimals that write every value of a cantools signal exactly: those of its
+    scale and offset (0.05 -> 2, 0.025 -> 3, 1 -> 0), at most 9."""
+    for d in range(10):
+        if all(abs(x * 10**d - round(x * 10**d)) < 1e-6 for x in (signal.scale, signal.offset)):
+            return d
+    return 9
+
+
+def _fmt(v, decimals: int = 4):
     if v is None:
         return ""
     if isinstance(v, float):
-        return "" if math.isnan(v) else f"{v:.4f}"
+        return "" if math.isnan(v) else f"{v:.{decimals}f}"
     return v

@@ -102,6 +102,8 @@ class Scenario:
     testcell: CellState
     timeline: tuple[Step, ...]
     sections: dict  # section name -> validated config instance
+    #: where it was read, for messages: "scenario file path/x.toml" or "scenario NAME"
+    where: str = ""
 
 
 def shipped() -> list[str]:
@@ -110,13 +112,15 @@ def shipped() -> list[str]:
                   if p.name.endswith(".toml"))
 
 
-def _read(name_or_path: str) -> tuple[str, dict]:
+def _read(name_or_path: str) -> tuple[str, str, dict]:
+    """(name, where it is for messages, its TOML) of a shipped scenario or a file."""
     path = Path(name_or_path)
     if path.suffix == ".toml" or path.exists():
         if not path.is_file():
             raise ScenarioError(f"scenario file {name_or_path} does not exist")
         try:
             text, name = path.read_text(encoding="utf-8"), path.stem
+            where = f"scenario file {name_or_path}"
         except (OSError, UnicodeDecodeError) as exc:
             why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
             raise ScenarioError(f"scenario file {name_or_path}: cannot read it ({why})") from None
@@ -126,10 +130,11 @@ def _read(name_or_path: str) -> tuple[str, dict]:
             raise ScenarioError(f"unknown scenario {name_or_path!r} "
                                 f"(shipped: {', '.join(shipped())}; or give a .toml file)")
         text, name = res.read_text(), name_or_path
+        where = f"scenario {name}"
     try:
-        return name, tomllib.loads(text)
+        return name, where, tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario {name}: not valid TOML ({exc})") from None
+        raise ScenarioError(f"{where}: not valid TOML ({exc})") from None
 
 
 def _types(cls) -> dict[str, tuple[type, ...]]:
@@ -195,11 +200,11 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
     ``section.key`` entries such as ``host.gain``) win over the file.
     ``reserved`` names section keys that the file must not set because another
     key is their one place (``{"plant": {"rpm": "[testcell] rpm"}}``)."""
-    name, data = _read(name_or_path)
+    name, where, data = _read(name_or_path)
     for section, keys in (reserved or {}).items():
         for key, where in keys.items():
             if isinstance(data.get(section), dict) and key in data[section]:
-                raise ScenarioError(f"scenario {name}: [{section}] {key} is set by {where}, "
+                raise ScenarioError(f"{where}: [{section}] {key} is set by {where}, "
                                     f"not here")
     data = dict(data)
     for key, value in (overrides or {}).items():
@@ -214,41 +219,41 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
     known = set(TOP_LEVEL) | set(section_types) | {"testcell", "timeline"}
     for key in data:
         if key not in known:
-            raise ScenarioError(f"scenario {name}: unknown key {key!r} "
+            raise ScenarioError(f"{where}: unknown key {key!r} "
                                 f"(known: {', '.join(sorted(known))})")
     for key, typ in TOP_LEVEL.items():
         if key in data and (not isinstance(data[key], typ) or isinstance(data[key], bool)):
-            raise ScenarioError(f"scenario {name}: {key} = {data[key]!r} should be "
+            raise ScenarioError(f"{where}: {key} = {data[key]!r} should be "
                                 f"{typ.__name__}")
     pace = data.get("pace", "lockstep")
     if pace not in PACES:
-        raise ScenarioError(f"scenario {name}: pace {pace!r} is not one of {', '.join(PACES)}")
+        raise ScenarioError(f"{where}: pace {pace!r} is not one of {', '.join(PACES)}")
     cycles = data.get("cycles", 200)
     if not 1 <= cycles <= 1_000_000:
-        raise ScenarioError(f"scenario {name}: cycles must be within 1..1000000")
+        raise ScenarioError(f"{where}: cycles must be within 1..1000000")
     if data.get("seed", 0) < 0:
-        raise ScenarioError(f"scenario {name}: seed = {data['seed']} is negative "
+        raise ScenarioError(f"{where}: seed = {data['seed']} is negative "
                             f"(a seed is 0 or more)")
     timeline_raw = data.get("timeline", [])
     if not isinstance(timeline_raw, list):
-        raise ScenarioError(f"scenario {name}: timeline must be an array of tables")
-    timeline = tuple(build(Step, step, f"scenario {name}: timeline[{i}]")
+        raise ScenarioError(f"{where}: timeline must be an array of tables")
+    timeline = tuple(build(Step, step, f"{where}: timeline[{i}]")
                      for i, step in enumerate(timeline_raw))
     shortened = (overrides or {}).get("cycles") is not None
     for i, step in enumerate(timeline):
         if step.cycle < 0 or (step.cycle >= cycles and not shortened):
-            raise ScenarioError(f"scenario {name}: timeline[{i}] cycle {step.cycle} is outside "
+            raise ScenarioError(f"{where}: timeline[{i}] cycle {step.cycle} is outside "
                                 f"0..{cycles - 1}")
-    testcell = build(CellState, data.get("testcell", {}), f"scenario {name}: [testcell]")
+    testcell = build(CellState, data.get("testcell", {}), f"{where}: [testcell]")
     for i, state in states_after_steps(testcell, timeline):
         try:
             state.validate()
         except ValueError as exc:
-            raise ScenarioError(f"scenario {name}: timeline[{i}] (cycle "
+            raise ScenarioError(f"{where}: timeline[{i}] (cycle "
                                 f"{timeline[i].cycle}): {exc}") from None
     # A run shortened on the command line simply ends before its later steps.
     timeline = tuple(step for step in timeline if step.cycle < cycles)
-    sections = {sec: build(cls, data.get(sec, {}), f"scenario {name}: [{sec}]")
+    sections = {sec: build(cls, data.get(sec, {}), f"{where}: [{sec}]")
                 for sec, cls in section_types.items()}
     return Scenario(
         name=name,
@@ -259,4 +264,5 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
         testcell=testcell,
         timeline=timeline,
         sections=sections,
+        where=where,
     )

@@ -12,12 +12,14 @@ and parse back to the same value there.
 from __future__ import annotations
 
 import ionspark.cli
+import ionspark.lab.spawn
 
 RUN = ["run", "--scenario", "controller-on", "--pace", "lockstep", "--cylinders", "6",
        "--firing-order", "1-5-3-6-2-4", "--pressure-cylinders", "1", "--cycles", "12",
        "--rpm", "3000", "--controller", "adaptive", "--gain", "0.2",
        "--trim-calibration", "/tmp/my-trim.json", "--seed", "9", "--interface", "socketcan",
-       "--channel", "vcan0", "--bitrate", "500000", "--data-bitrate", "2000000", "--classic"]
+       "--channel", "vcan0", "--bitrate", "500000", "--data-bitrate", "2000000", "--classic",
+       "--log", "run.blf", "--log", "run.mf4", "--log-channel", "can1"]
 SETTINGS = ("scenario", "pace", "cylinders", "firing_order", "pressure_cylinders", "cycles",
             "rpm", "controller", "gain", "trim_calibration", "seed", "interface", "channel",
             "bitrate", "data_bitrate", "classic")
@@ -32,6 +34,9 @@ def test_every_run_setting_reaches_every_node_command(tmp_path):
         node_args = parser.parse_args(argv[3:])
         for name in SETTINGS:
             assert getattr(node_args, name) == getattr(run_args, name), (role, name)
+        if role == "recorder":  # the logs are the recorder's alone
+            assert node_args.log == run_args.log == ["run.blf", "run.mf4"]
+            assert node_args.log_channel == run_args.log_channel == "can1"
 
 
 def test_json_output_takes_numpy_arrays_and_scalars():

@@ -45,7 +45,7 @@ def test_a_killed_recorders_log_is_cut_to_whole_lines_and_its_table_rebuilt(tmp_
     record(whole, frames)
     killed = tmp_path / "killed"
     rec = record(killed, frames, write=False)
-    rec.log.file.flush()  # as far as the OS got before SIGKILL ...
+    rec.logs[0].flush()  # as far as the OS got before SIGKILL ...
     with open(killed / "can.log.partial", "a") as f:
         f.write("(1000.5) vcan0 110#00")  # ... and a line cut in the middle
     assert recording.salvage_log(killed)
@@ -87,7 +87,7 @@ def test_a_field_comes_from_the_first_table_that_has_it():
 
 
 def test_the_launcher_accounts_for_a_cycle_no_recorder_heard(tmp_path):
-    import ionspark.lab.buses
+    import ionspark.lab.summary
 
     record(tmp_path, [m for k in (0, 1, 3) for m in cycle_frames(k)])
     rec = ionspark.lab.summary.account_recordings(tmp_path, [tmp_path], 4, (1,))

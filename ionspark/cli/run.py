@@ -56,6 +56,28 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--out", help="output directory (default: out/<scenario>)")
 
 
+def log_name(text: str) -> str:
+    """``--log``'s file name (argparse type)."""
+    from ionspark.lab.options import check_log_option
+
+    try:
+        return check_log_option(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("log ")) from None
+
+
+def add_log_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("logs (can.log, candump -L text, is always written)")
+    g.add_argument("--log", type=log_name, action="append", default=[], metavar="NAME",
+                   help="also log the traffic to NAME in the output directory, in the format "
+                        "of its suffix: .log (candump -L), .asc or .blf (CANalyzer/CANoe), "
+                        ".mf4 (CANape/INCA); may be repeated")
+    g.add_argument("--log-channel", metavar="NAME",
+                   help="the interface name the logs give the frames (default: the run's "
+                        "channel, vcan0 on the virtual bus), so canplayer replays can.log "
+                        "onto that interface as is")
+
+
 def restart_roles(text: str) -> frozenset[str]:
     """``--restart``'s comma-separated node names (argparse type)."""
     try:
@@ -105,7 +127,11 @@ def add_subparser(sub) -> None:
     p = sub.add_parser("run", help="closed-loop experiment: plant, ECU, host, test cell, recorder")
     add_scenario_options(p)
     add_bus_options(p)
-    p.add_argument("--timeout", type=positive_float, help="give up after this many seconds")
+    add_log_options(p)
+    p.add_argument("--timeout", type=positive_float, metavar="S",
+                   help="give up after S seconds (default: from the run's length: in real "
+                        "time 1.5 x the engine's time at the scenario's speeds, in lockstep "
+                        "0.05 s per cylinder-cycle, plus 120 s for start-up)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--json", action="store_true", help="print summary.json")
@@ -144,6 +170,8 @@ def add_subparser(sub) -> None:
         p = sub.add_parser(role, help=f"run {text} alone on a bus")
         add_scenario_options(p)
         add_bus_options(p)
+        if role == "record":
+            add_log_options(p)
         if role == "plant":
             p.add_argument("--no-wait-peers", dest="wait_peers", action="store_false",
                            help="start at once instead of waiting for the other nodes")

@@ -3,39 +3,20 @@ failure one line."""
 
 from __future__ import annotations
 
+import errno
 import logging
 import sys
 from pathlib import Path
 
+from ionspark.canlog import can  # noqa: E402 - python-can without asammdf (see there)
+from ionspark.lab.adapters import (
+    install_hint,
+    missing_option,
+    related_warnings,
+    socketcan_missing,
+)
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.options import RunOptions
-
-
-def _import_can():
-    """``import can``, without its MF4 support when nothing imported python-can yet.
-
-    ``can.io`` imports asammdf (and with it pandas, sympy, canmatrix...) for
-    its MF4 reader and writer whenever asammdf is installed: measured 1.2-1.9 s
-    of every ionspark process's start on a PC and 40 s in the emulated vcan
-    guest, five times per run in processes. ionspark logs candump text and
-    never reads or writes MF4, so asammdf is hidden while python-can imports
-    (``can.MF4Reader``/``MF4Writer`` then say asammdf is missing) and is
-    importable again afterwards.
-    """
-    if "can" in sys.modules or "asammdf" in sys.modules:
-        import can
-    else:
-        sys.modules["asammdf"] = None  # type: ignore[assignment] - ImportError on import
-        try:
-            import can
-        finally:
-            if sys.modules.get("asammdf", 0) is None:
-                del sys.modules["asammdf"]
-    return can
-
-
-can = _import_can()
-
 
 # ------------------------------------------------------------------ buses
 DEFAULT_CHANNEL = "vcan0"
@@ -166,8 +147,8 @@ class _CanLogCapture(logging.Handler):
         self.logger.removeHandler(self)
         self.logger.propagate = self.propagate
 
-    def text(self) -> str:
-        return "; ".join(r.getMessage().strip() for r in self.records)
+    def messages(self) -> list[str]:
+        return [r.getMessage().strip() for r in self.records]
 
     def replay(self) -> None:
         for r in self.records:
@@ -216,6 +197,25 @@ def rcvbuf_warning(bus: can.BusABC) -> str | None:
             f" the limit: sudo sysctl -w net.core.rmem_max={bus.rmem_max_needed}")
 
 
+def _open_error(where: str, interface: str, exc: BaseException, said: list[str]) -> str:
+    """The one line for an interface that did not open: the option it lacks, else
+    python-can's reason with its warnings, or what the adapter needs installed."""
+    missing = missing_option(interface, exc)
+    if missing:
+        return f"{where}: {missing}"
+    if interface == "socketcan" and getattr(exc, "errno", None) == errno.EAFNOSUPPORT:
+        return f"{where}: {socketcan_missing() or exc}"
+    notes = [f"python-can: {'; '.join(said)}"] if said else []
+    # a driver or module that is not there (pcan says so with an OSError, kvaser with
+    # a warning and then a NameError)
+    text = " ".join([str(exc), *said]).lower()
+    if isinstance(exc, ImportError | can.CanInterfaceNotImplementedError) or any(
+            w in text for w in ("not found", "unavailable", "could not import", "no module")):
+        need = install_hint(interface)
+        notes += [f"it needs {need}"] if need else []
+    return f"{where}: {exc}" + (f" ({'; '.join(notes)})" if notes else "")
+
+
 def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
     """A python-can bus from the command line (or python-can's own config); any
     failure is one line (a :class:`LaunchError`, exit 2) saying what to do. On
@@ -224,20 +224,16 @@ def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
     where = f"cannot open CAN interface {cfg['interface']!r}" + (
         f" channel {cfg['channel']!r}" if "channel" in cfg else "")
     if cfg["interface"] == "socketcan":
-        problem = _socketcan_problem(cfg["channel"], cfg.get("fd", False))
+        # a kernel without CAN at all first: its missing vcan0 is not the problem
+        problem = socketcan_missing() or _socketcan_problem(cfg["channel"], cfg.get("fd", False))
         if problem:
             raise LaunchError(f"{where}: {problem}")
     with _CanLogCapture() as said:
         try:
             bus = _make_bus(cfg)
-        except (can.CanError, OSError, ValueError, ImportError, TypeError) as exc:
-            hint = ""
-            if cfg["interface"] == "socketcan" and getattr(exc, "errno", None) == 97:
-                hint = (" (this kernel has no SocketCAN: sudo modprobe can-raw, or run under "
-                        ".ci/uml-vcan)")
-            elif said.records:
-                hint = f" (python-can: {said.text()})"
-            error = f"{where}: {exc}{hint}"
+        except Exception as exc:  # noqa: BLE001 - drivers fail in any way (kvaser without
+            # canlib: a NameError); each is one line saying so, never a traceback
+            error = _open_error(where, cfg["interface"], exc, related_warnings(said.messages()))
         else:
             error = None
     if error is not None:

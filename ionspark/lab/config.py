@@ -47,18 +47,18 @@ def load_run(args: RunOptions):
     try:
         plant.validate()
     except ValueError as exc:
-        raise LaunchError(f"scenario {sc.name}: {exc}") from None
+        raise LaunchError(f"{sc.where}: {exc}") from None
     for i, state in states_after_steps(cell, sc.timeline):  # the model covers every step
         try:
             replace(plant, rpm=state.rpm, map_kpa=state.map_kpa, water=state.water).validate()
         except ValueError as exc:
-            raise LaunchError(f"scenario {sc.name}: timeline step at cycle "
+            raise LaunchError(f"{sc.where}: timeline step at cycle "
                              f"{sc.timeline[i].cycle}: {exc}") from None
     states = [cell] + [state for _, state in states_after_steps(cell, sc.timeline)]
     if plant.pressure_sensed() != plant.monitored_cylinders() and (
             sc.sections["host"].feedback == "pressure"
             or any(state.feedback == "pressure" for state in states)):
-        raise LaunchError(f"scenario {sc.name}: pressure feedback needs the pressure of every "
+        raise LaunchError(f"{sc.where}: pressure feedback needs the pressure of every "
                          f"cylinder, not pressure_cylinders = {plant.pressure_cylinders!r}")
     return sc, {**sc.sections, "plant": plant}
 

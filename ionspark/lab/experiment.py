@@ -6,11 +6,13 @@ import sys
 from pathlib import Path
 
 from ionspark.lab.buses import bus_config, check_bus_capacity, describe_bus, open_bus
+from ionspark.lab.compile_notice import CompileNotice
 from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError, output_problem
+from ionspark.lab.nodes import log_channel
 from ionspark.lab.options import RunOptions
 from ionspark.lab.spawn import default_spawn
-from ionspark.lab.summary import lacking_data, write_results
+from ionspark.lab.summary import lacking_data, run_settings, write_results
 from ionspark.lab.supervise import run_processes
 from ionspark.lab.threads import run_threads
 
@@ -29,10 +31,7 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
         raise LaunchError(str(exc)) from None
     sc, configs = load_run(args)
     out_dir = Path(args.out or Path("out") / sc.name).absolute()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("summary.json", "cycles.csv", "can.log", "experiment.png"):
-        (out_dir / stale).unlink(missing_ok=True)  # never leave an old result looking new
-    timeout = args.timeout or max(120.0, 0.05 * sc.cycles * configs["plant"].cylinders)
+    timeout = args.timeout or default_timeout_s(sc, configs["plant"].cylinders)
     cfg = bus_config(args)
     check_bus_capacity(sc, configs, cfg, args.classic)  # before anything starts
     virtual = cfg["interface"] == "virtual"
@@ -58,24 +57,74 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
         raise LaunchError("--keep-going and --restart supervise node processes; here the nodes "
                          "run as threads of one process (use --interface socketcan ... with "
                          "--spawn fork or exec)")
+    with CompileNotice(enabled=not args.quiet):
+        summary = _run_nodes(args, sc, configs, cfg, spawn, out_dir, timeout, status)
+    summary["settings"] = run_settings(opts, sc, configs, cfg)
+    write_results(summary, out_dir, plots=not args.no_plots and summary["cycles"] > 0)
+    return summary, out_dir
+
+
+def _run_nodes(args: RunOptions, sc, configs: dict, cfg: dict, spawn: str, out_dir: Path,
+               timeout: float, status: dict) -> dict:
+    """The nodes' run, as threads or processes, into its summary (not yet written)."""
+    virtual = cfg["interface"] == "virtual"
+    # the bus opens (a real one is probed by run_processes) before the old results go
+    logs = {"channel_name": log_channel(args, cfg), "logs": tuple(args.log)}
     if virtual:
+        clear_results(out_dir, logs["logs"])
         summary = run_threads(sc, configs, args.classic, out_dir, not args.quiet, timeout,
-                              **status)
+                              **status, **logs)
     elif spawn == "threads":
         bus = open_bus(args, cfg)
+        clear_results(out_dir, logs["logs"])
         try:
             summary = run_threads(sc, configs, args.classic, out_dir, not args.quiet, timeout,
-                                  real_bus=bus,
-                                  channel_name=str(cfg.get("channel", cfg["interface"])),
-                                  **status)
+                                  real_bus=bus, **status, **logs)
         finally:
             bus.shutdown()
         summary["bus"] = {"interface": cfg["interface"], "channel": cfg.get("channel"),
                           "fd": cfg.get("fd"), "spawn": spawn}
     else:
-        summary = run_processes(args, sc, out_dir, not args.quiet, timeout, configs)
-    write_results(summary, out_dir, plots=not args.no_plots and summary["cycles"] > 0)
-    return summary, out_dir
+        summary = run_processes(args, sc, out_dir, not args.quiet, timeout, configs,
+                                on_bus_open=lambda d: clear_results(d, logs["logs"]))
+    return summary
+
+
+#: What a run writes into its output directory, removed before a new run writes any
+#: (an old figure beside a new table would pass for its result).
+RESULT_FILES = ("summary.json", "cycles.csv", "can.log", "experiment.png")
+#: Seconds a run may take beyond its own length: start-up (the first run of a
+#: machine compiles the numba kernels: about a minute), nodes as processes, the drain.
+START_ALLOWANCE_S = 120.0
+#: Lockstep pace: wall seconds per cylinder-cycle allowed (a one-CPU guest runs
+#: about 0.02; a PC 0.002).
+LOCKSTEP_S_PER_CYLINDER_CYCLE = 0.05
+
+
+def default_timeout_s(sc, cylinders: int) -> float:
+    """How long a run may take before the launcher gives up on it, from what it is:
+    in real time the engine's own time (two revolutions per cycle at each step's
+    speed) half again, in lockstep :data:`LOCKSTEP_S_PER_CYLINDER_CYCLE` per
+    cylinder-cycle; plus :data:`START_ALLOWANCE_S`."""
+    from ionspark.scenario import states_after_steps
+
+    if sc.pace != "realtime":
+        return START_ALLOWANCE_S + LOCKSTEP_S_PER_CYLINDER_CYCLE * sc.cycles * cylinders
+    changes = [(0, sc.testcell.rpm)] + [(sc.timeline[i].cycle, state.rpm)
+                                        for i, state in states_after_steps(sc.testcell,
+                                                                           sc.timeline)]
+    engine_s = 0.0
+    for (start, rpm), (end, _) in zip(changes, changes[1:] + [(sc.cycles, 0.0)], strict=True):
+        engine_s += max(min(end, sc.cycles) - start, 0) * 120.0 / rpm
+    return START_ALLOWANCE_S + 1.5 * engine_s
+
+
+def clear_results(out_dir: Path, logs: tuple[str, ...] = ()) -> None:
+    """Make ``out_dir`` and remove an earlier run's results from it
+    (:data:`RESULT_FILES`, and the logs this run writes beside can.log)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in (*RESULT_FILES, *logs):
+        (out_dir / stale).unlink(missing_ok=True)
 
 
 def incomplete_reason(summary: dict) -> str:

@@ -16,7 +16,9 @@ from ionspark.lab.options import ROLES, RunOptions
 
 
 def make_node(role: str, sc, configs: dict, classic: bool, out_dir: Path | None,
-              channel: str, peers: tuple[str, ...]):
+              channel: str, peers: tuple[str, ...], logs: tuple[str, ...] = ()):
+    """Node ``role`` of the run; ``channel`` and ``logs`` are the recorder's: the
+    interface name its logs give the frames and the logs beside can.log."""
     # every node rejects frames about cylinders the run does not have
     cylinders = configs["plant"].monitored_cylinders()
     if role == "plant":
@@ -39,8 +41,15 @@ def make_node(role: str, sc, configs: dict, classic: bool, out_dir: Path | None,
     if role == "recorder":
         from ionspark.recorder import RecorderNode
 
-        return RecorderNode(out_dir, classic, channel=channel, pace=sc.pace, cylinders=cylinders)
+        return RecorderNode(out_dir, classic, channel=channel, pace=sc.pace, cylinders=cylinders,
+                            logs=logs)
     raise LaunchError(f"unknown node {role!r}")
+
+
+def log_channel(opts: RunOptions, cfg: dict) -> str:
+    """The interface name a run's logs give its frames: ``log_channel``, else the
+    bus's channel (vcan0 on the virtual bus), so canplayer replays can.log as is."""
+    return opts.log_channel or str(cfg.get("channel", cfg["interface"]))
 
 
 PEER_NAMES = {"ecu": "ECU", "host": "Host", "testcell": "TestCell", "recorder": "Recorder"}
@@ -80,8 +89,8 @@ def run_node(role: str, args: RunOptions) -> dict:
     bus = open_bus(args, cfg)  # before the node: a bad interface fails at once, in one line
     try:
         peers = tuple(PEER_NAMES[r] for r in ROLES if r != "plant") if args.wait_peers else ()
-        node = make_node(role, sc, configs, args.classic, out_dir,
-                         str(cfg.get("channel", cfg["interface"])), peers)
+        node = make_node(role, sc, configs, args.classic, out_dir, log_channel(args, cfg),
+                         peers, tuple(args.log))
         runner = NodeRunner(node, bus, time.monotonic, stop)
     except BaseException:
         bus.shutdown()

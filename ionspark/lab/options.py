@@ -39,6 +39,8 @@ class RunOptions:
     firing_order: str | None = None  # "1-3-4-2"
     pressure_cylinders: str | None = None  # "all" | "1,5"
     out: str | None = None  # output directory; None: out/<scenario>
+    log: tuple[str, ...] = ()  # more logs beside can.log, by file name (format: suffix)
+    log_channel: str | None = None  # the interface name in the logs; None: the channel
     # the bus
     interface: str | None = None  # python-can interface; None: the in-process virtual bus
     channel: str | None = None
@@ -69,6 +71,8 @@ class RunOptions:
             raise ValueError(f"spawn {self.spawn!r} is not one of {', '.join(SPAWN_MODES)}")
         if self.restart is not None:
             parse_restart(self.restart)
+        for name in self.log or ():
+            check_log_option(name)
 
     @classmethod
     def from_namespace(cls, ns) -> RunOptions:
@@ -88,3 +92,18 @@ def parse_restart(value: str | Iterable[str]) -> frozenset[str]:
                          f"restarted are {', '.join(RESTARTABLE)} (a new plant would be a "
                          f"new experiment)")
     return frozenset(names)
+
+
+def check_log_option(name: str) -> str:
+    """``name`` if it can be a ``log`` setting (a file name in the output directory,
+    in a format of :data:`ionspark.canlog.LOG_FORMATS`), else ``ValueError``."""
+    from ionspark.canlog import check_log_name
+
+    if not name or "/" in name or "\\" in name or name in (".", ".."):
+        raise ValueError(f"log {name!r}: a file name, written in the output directory")
+    if name == "can.log":
+        raise ValueError("log can.log: every run writes it; name another file")
+    problem = check_log_name(name)
+    if problem:
+        raise ValueError(f"log {problem}")
+    return name

@@ -26,6 +26,7 @@ class Progress:
         self._last = 0.0 if self.tty else self.t0
         self._shown = -1
         self._usable: tuple[int, int] | None = None
+        self._first: tuple[float, int] | None = None  # (time, count) the cycles began
 
     def update(self, done: int, force: bool = False,
                usable: tuple[int, int] | None = None) -> None:
@@ -36,8 +37,15 @@ class Progress:
         if not self.tty and done == self._shown:
             return
         self._last, self._shown = now, done
-        rate = done / max(now - self.t0, 1e-9)
-        eta = f"eta {(self.total - done) / rate:5.1f} s" if rate > 0 else "starting"
+        if done and self._first is None:
+            self._first = (now, done)
+        # the rate since the first cycle: the start-up (the first run on a machine
+        # compiles the kernels for a minute) is not the loop's speed
+        rate = 0.0
+        if self._first is not None and now > self._first[0]:
+            rate = (done - self._first[1]) / (now - self._first[0])
+        eta = (f"eta {(self.total - done) / rate:5.1f} s" if rate > 0
+               else "first cycle" if done else "starting")
         line = f"  {done}/{self.total} cylinder-cycles  {rate:7.0f}/s  {eta} "
         if usable is not None and usable[1]:
             line += f" loop on: {100 * usable[0] / usable[1]:3.0f} % usable "

@@ -47,6 +47,11 @@ def node_argv(role: str, args: RunOptions, out_dir: Path) -> list[str]:
         value = getattr(args, flag, None)
         if value is not None:
             argv += [f"--{flag.replace('_', '-')}", str(value)]
+    if role == "recorder":  # the logs are its alone
+        for name in args.log:
+            argv += ["--log", name]
+        if args.log_channel:
+            argv += ["--log-channel", args.log_channel]
     if args.classic:
         argv.append("--classic")
     return argv

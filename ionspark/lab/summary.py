@@ -166,7 +166,40 @@ def control_figures(cycles_csv: Path | dict) -> dict:
     return out
 
 
+def run_settings(opts, sc, configs: dict, bus: dict) -> dict:
+    """What the run was asked to do, as summary.json's ``settings``: enough to tell
+    runs apart in a figure's title and to build the same nodes again (``ionspark
+    replay``). ``scenario`` is what the run was given (a shipped name or a file)."""
+    plant, host, cell = configs["plant"], configs["host"], sc.testcell
+    return {
+        "scenario": opts.scenario or sc.name, "pace": sc.pace, "engine_cycles": sc.cycles,
+        "seed": sc.seed, "cylinders": plant.cylinders, "firing_order": plant.firing_order,
+        "pressure_cylinders": plant.pressure_cylinders,
+        "rpm": cell.rpm, "map_kpa": cell.map_kpa, "ppp_ref_deg": cell.ppp_ref_deg,
+        "controller_on": cell.controller, "timeline_steps": len(sc.timeline),
+        "estimator": host.estimator, "controller": host.controller, "gain": host.gain,
+        "trim_calibration": host.trim_calibration or None,
+        "classic": bool(opts.classic), "interface": bus["interface"],
+        "channel": bus.get("channel"),
+    }
+
+
+def figure_title(summary: dict) -> str:
+    """The experiment figure's title: the scenario and what sets it apart."""
+    st = summary.get("settings")
+    if not st:
+        return summary["scenario"]
+    steps = f", {st['timeline_steps']} steps" if st["timeline_steps"] else ""
+    return (f"{summary['scenario']} ({st['pace']}, seed {st['seed']}): controller "
+            f"{st['controller']}, C = {st['gain']:g}, estimator {st['estimator']}; "
+            f"{st['rpm']:g} rpm, {st['map_kpa']:g} kPa{steps}; {st['cylinders']} cyl.")
+
+
 def write_results(summary: dict, out_dir: Path, plots: bool) -> None:
+    """summary.json, with the control figures of cycles.csv, and the experiment
+    figure unless ``plots`` is false or the table has no rows (a run whose
+    recorder heard nothing: the summary says why, there is nothing to draw)."""
+    c: dict = {}
     if (out_dir / "cycles.csv").exists() and summary["cycles"]:
         from ionspark.results.analysis import HEALTH_COLUMNS, loop_health, read_cycles
         from ionspark.results.loop_report import overall_effective
@@ -181,10 +214,10 @@ def write_results(summary: dict, out_dir: Path, plots: bool) -> None:
 
     tmp.write_text(json.dumps(jsonable(summary), indent=2, allow_nan=False) + "\n")
     tmp.replace(out_dir / "summary.json")
-    if plots and (out_dir / "cycles.csv").exists():
+    if plots and c:
         from ionspark.results.plots import plot_experiment
 
-        plot_experiment(out_dir / "cycles.csv", out_dir, title=summary["scenario"])
+        plot_experiment(out_dir / "cycles.csv", out_dir, title=figure_title(summary))
 
 
 def lacking_data(summary: dict) -> str:

@@ -192,7 +192,7 @@ def _clean_outputs(out_dir: Path) -> None:
 
 
 def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
-                  configs: dict | None = None) -> dict:
+                  configs: dict | None = None, on_bus_open=None) -> dict:
     """Every node its own OS process on a real interface (vcan0, can0, an adapter).
 
     The plant waits for the others' heartbeats, runs the experiment and exits;
@@ -200,18 +200,24 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     test cell are stopped with SIGTERM, and each node writes ``<node>.json``,
     merged here into one summary. A node that dies, a timeout or a SIGTERM /
     Ctrl-C to the launcher stops all of them, and whatever they wrote is still
-    merged (the summary then says ``complete: false`` and why). With
+    merged (the summary then says ``complete: false`` and why). ``on_bus_open(out_dir)``
+    is called once the bus is known to open, before anything is written. With
     ``--keep-going`` / ``--restart`` (:class:`Policy`) a node's death does not stop
     the others. While a node runs, its process id is in ``DIR/<node>.pid``.
     """
     cfg = bus_config(args)
     open_bus(args, cfg).shutdown()  # a bad interface: one line now, not five node logs
+    if on_bus_open is not None:
+        on_bus_open(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     spawn = getattr(args, "spawn", None) or default_spawn(cfg["interface"])
     if spawn not in ("fork", "exec"):
         raise LaunchError(f"run_processes: --spawn {spawn} starts no processes")
     policy = policy_of(args)
     _clean_outputs(out_dir)
-    if spawn == "fork":
+    # forked nodes inherit the loaded kernels; exec'd ones load the cache this writes
+    # (five processes compiling the same kernels at once would race on it)
+    if spawn in ("fork", "exec"):
         warm_up_nodes(sc, configs if configs is not None else load_run(args)[1], args.classic)
     failure = None
     bar = Progress(sc.cycles * sc.sections["plant"].cylinders, progress)

@@ -20,10 +20,11 @@ from ionspark.lab.summary import account_recordings, summarise
 def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
                 timeout_s: float, real_bus: can.BusABC | None = None,
                 channel_name: str = DEFAULT_CHANNEL, status: Path | None = None,
-                status_period_s: float = 10.0) -> dict:
+                status_period_s: float = 10.0, logs: tuple[str, ...] = ()) -> dict:
     """All nodes as threads on one python-can virtual bus; with ``real_bus``, that
     bus is joined to it by a :class:`Gateway` (``--spawn threads``); with
-    ``status``, a :class:`RunStatus` line there every ``status_period_s``."""
+    ``status``, a :class:`RunStatus` line there every ``status_period_s``.
+    ``channel_name`` and ``logs`` are the recorder's (:func:`make_node`)."""
     from dbc.runtime import NodeRunner, SharedFrameVirtualBus, start_thread
 
     channel = f"ionspark-{uuid.uuid4().hex[:8]}"
@@ -35,7 +36,7 @@ def run_threads(sc, configs, classic: bool, out_dir: Path, progress: bool,
         # 210 deg (5.8 ms at 6000 rpm) between the crank trigger and the latch.
         sys.setswitchinterval(0.0005)
     peers = tuple(PEER_NAMES[r] for r in ROLES if r != "plant")
-    nodes = {r: make_node(r, sc, configs, classic, out_dir, channel_name, peers)
+    nodes = {r: make_node(r, sc, configs, classic, out_dir, channel_name, peers, logs)
              for r in ROLES}
     buses = {r: SharedFrameVirtualBus(channel=channel, receive_own_messages=False)
              for r in ROLES}

@@ -42,6 +42,10 @@ STRETCHES = {
     "pressure_fallback": ("tab:purple", "no usable ion estimate: pressure fed back"),
 }
 
+#: Under the legend: what its abbreviations and shadings mean.
+LEGEND_NOTE = ("LP: the thesis's first-order low-pass filter of the PPP (Publ. 5 Sec. 6.2), "
+               "for display. Shaded stretches may overlap (the controller off while water "
+               "is on, say): their colours then mix.")
 #: The columns of cycles.csv that :func:`plot_experiment` reads.
 PLOT_COLUMNS = ("cycle", "cylinder", "ppp_ref_deg", "ppp_true_deg", "ppp_est_deg", "misfire",
                 "spark_advance_deg", "torque_nm", "controller_on", "water_on",
@@ -151,7 +155,7 @@ def experiment_figure(c: dict[str, np.ndarray], title: str = "",
     fig = plt.figure(figsize=(9, 8) if ncols == 1 else (3.9 * ncols, 7.2 * blocks))
     # the last row holds the legend (an axes, so that the layout makes room for it)
     grid = fig.add_gridspec(3 * blocks + 1, ncols,
-                            height_ratios=[1.5, 1, 1] * blocks + [0.35 if ncols == 1 else 0.3])
+                            height_ratios=[1.5, 1, 1] * blocks + [0.5 if ncols == 1 else 0.4])
     rows: list[list] = [[], [], []]  # the panels of each quantity, to share their scales
     for i, cylinder in enumerate(chosen):
         block, col = divmod(i, MAX_COLUMNS)
@@ -190,5 +194,7 @@ def _legend(where, axes, ncols: int) -> None:
         for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
             seen.setdefault(label, handle)
     where.axis("off")
-    where.legend(list(seen.values()), list(seen), loc="center", fontsize=7,
+    where.legend(list(seen.values()), list(seen), loc="upper center", fontsize=7,
                  ncol=min(len(seen), 3 if ncols == 1 else 5), frameon=False)
+    where.text(0.5, 0.0, LEGEND_NOTE, transform=where.transAxes, ha="center", va="bottom",
+               fontsize=6.5, color="0.3", wrap=True)
