@@ -135,15 +135,18 @@ def read_log(path: str | Path) -> Iterator[can.Message]:
         raise ValueError(check_log_name(path.name))
     if not path.is_file():
         raise ValueError(f"{path}: no such log file")
-    if suffix == ".mf4":
-        reader = _mf4_module().MF4Reader(path)
-    elif suffix == ".asc":  # the times of the frames, not since the first
-        reader = can.LogReader(path, relative_timestamp=False)
-    else:
-        reader = can.LogReader(path)
+    try:
+        if suffix == ".mf4":
+            reader = _mf4_module().MF4Reader(path)
+        elif suffix == ".asc":  # the times of the frames, not since the first
+            reader = can.LogReader(path, relative_timestamp=False)
+        else:
+            reader = can.LogReader(path)
+    except Exception as exc:  # noqa: BLE001 - each reader fails its own way (BLFParseError)
+        raise ValueError(f"{path}: not a readable {suffix} log ({exc})") from None
     try:
         yield from reader
-    except (ValueError, IndexError, KeyError, OSError, EOFError) as exc:
+    except Exception as exc:  # noqa: BLE001 - a file cut or corrupt partway
         raise ValueError(f"{path}: not a readable {suffix} log ({exc})") from None
     finally:
         reader.stop()

@@ -202,9 +202,9 @@ def load_scenario(name_or_path: str, section_types: dict[str, type],
     key is their one place (``{"plant": {"rpm": "[testcell] rpm"}}``)."""
     name, where, data = _read(name_or_path)
     for section, keys in (reserved or {}).items():
-        for key, where in keys.items():
+        for key, its_place in keys.items():
             if isinstance(data.get(section), dict) and key in data[section]:
-                raise ScenarioError(f"{where}: [{section}] {key} is set by {where}, "
+                raise ScenarioError(f"{where}: [{section}] {key} is set by {its_place}, "
                                     f"not here")
     data = dict(data)
     for key, value in (overrides or {}).items():
