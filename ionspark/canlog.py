@@ -83,8 +83,14 @@ def _writer(path: Path, suffix: str, channel: str):
         return _mf4_module().MF4Writer(path)
     if suffix == ".log":
         return can.CanutilsLogWriter(path, channel=channel)
-    number = int(channel) if channel.isdigit() else 1
-    return {".asc": can.ASCWriter, ".blf": can.BLFWriter}[suffix](path, channel=number)
+    return {".asc": can.ASCWriter, ".blf": can.BLFWriter}[suffix](
+        path, channel=channel_number(channel))
+
+
+def channel_number(channel: str) -> int:
+    """The channel number of the formats that number them (ASC, BLF, MF4): the
+    name's if it is a number ("2"), else 1."""
+    return int(channel) if channel.isdigit() and 0 < int(channel) < 256 else 1
 
 
 class LogFile:
@@ -99,14 +105,17 @@ class LogFile:
         self.channel = channel
         self.partial = self.path.with_name(self.path.name + ".partial")
         self._writer = _writer(self.partial, self.suffix, channel)
-        # candump text names the channel of each frame: the run's, not the bus object's
-        self._own_channel = self.suffix == ".log"
+        # Each frame goes in on the run's channel, not the bus object's: candump text
+        # would name the in-process bus, and the numbered formats would take the
+        # digits of its name for a channel number (MF4: "out of bounds for uint8").
+        # None: the writer's own (the text log's interface name).
+        self._frame_channel = None if self.suffix == ".log" else channel_number(channel)
         self.frames = 0
 
     def write(self, msg: can.Message) -> None:
-        if self._own_channel and msg.channel is not None:
+        if msg.channel != self._frame_channel:
             msg = copy.copy(msg)
-            msg.channel = None  # the writer's channel
+            msg.channel = self._frame_channel
         self._writer.on_message_received(msg)
         self.frames += 1
 

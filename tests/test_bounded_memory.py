@@ -116,7 +116,7 @@ def test_the_recorder_streams_rows_in_order_and_keeps_only_a_window(tmp_path):
     assert [(int(r["cycle"]), int(r["cylinder"])) for r in rows] == [
         (k, c) for k in range(300) for c in (1, 3)]
     assert list(rows[0]) == list(COLUMNS)
-    assert [r["ppp_ref_deg"] for r in rows[203:206]] == ["16.0000", "19.0000", "19.0000"]
+    assert [r["ppp_ref_deg"] for r in rows[203:206]] == ["16.00", "19.00", "19.00"]
     assert rows[2 * 200 + 1]["estimate_status"] == "ok"  # the late answer, within the window
     s = rec.summary()
     assert s["rows"] == 600 and s["incomplete_rows"] == 0 and s["late_frames"] == 0
@@ -138,7 +138,7 @@ def test_a_frame_for_a_written_row_is_counted_not_lost(tmp_path):
     rows = rows_of(tmp_path / "cycles.csv")
     assert len(rows) == 10 and s["incomplete_rows"] == 1 == s["rows"] - 9
     assert rows[3]["ppp_est_deg"] == ""  # written without it, as it was when closed
-    assert rows[0]["ppp_ref_deg"] == "16.0000" and rows[9]["ppp_ref_deg"] == "21.0000"
+    assert rows[0]["ppp_ref_deg"] == "16.00" and rows[9]["ppp_ref_deg"] == "21.00"
     assert (tmp_path / "can.log").read_text().count("\n") == rec.frames == 53  # all logged
 
 

@@ -107,3 +107,14 @@ def test_reading_a_log_that_is_not_one_says_so(tmp_path):
     with pytest.raises(ValueError, match="no such log file"):
         list(read_log(tmp_path / "absent.asc"))
     assert check_log_name("x.trc") and not any(check_log_name(f"x{s}") for s in LOG_FORMATS)
+
+
+@pytest.mark.parametrize("suffix", sorted(LOG_FORMATS))
+def test_a_frame_keeps_the_runs_channel_whatever_bus_it_came_from(tmp_path, suffix):
+    """The in-process bus's name has digits ("ionspark-3924abcd"): MF4 took them for a
+    channel number and failed ("3924 out of bounds for uint8") on some runs."""
+    log = LogFile(tmp_path / f"x{suffix}", "vcan0")
+    log.write(can.Message(arbitration_id=0x80, data=b"\x01\x02", channel="ionspark-3924abcd"))
+    log.close()
+    (msg,) = read_log(tmp_path / f"x{suffix}")
+    assert msg.channel == ("vcan0" if suffix == ".log" else 1)
