@@ -70,11 +70,25 @@ def frame_time(
     worst_case: bool = True,
 ) -> tuple[int, int, float]:
     """``(nominal bits, data-phase bits, seconds)`` of one frame of ``message``."""
-    if not message.is_fd:
-        bits = classic_frame_bits(message.length, worst_case)
+    brs = message.is_fd and str(contract.attribute(message, "CANFD_BRS")) == "1"
+    return frame_seconds(message.length, message.is_fd, brs, bitrate, data_bitrate, worst_case)
+
+
+def frame_seconds(
+    n: int,
+    fd: bool,
+    brs: bool,
+    bitrate: float,
+    data_bitrate: float,
+    worst_case: bool = True,
+) -> tuple[int, int, float]:
+    """``(nominal bits, data-phase bits, seconds)`` of one frame of ``n`` data bytes,
+    CAN FD or classic, the data phase at ``data_bitrate`` when ``brs`` (a frame seen
+    on a bus: ``ionspark monitor`` measures the load with it)."""
+    if not fd:
+        bits = classic_frame_bits(n, worst_case)
         return bits, 0, bits / bitrate
-    nominal, data = fd_frame_bits(message.length, worst_case)
-    brs = str(contract.attribute(message, "CANFD_BRS")) == "1"
+    nominal, data = fd_frame_bits(n, worst_case)
     return nominal, data, nominal / bitrate + data / (data_bitrate if brs else bitrate)
 
 
