@@ -10,7 +10,8 @@ import pytest
 import ionspark
 import ionspark.cli
 
-NUMERICS = ("numpy", "scipy", "numba", "cantools", "can", "matplotlib", "asammdf")
+NUMERICS = ("numpy", "scipy", "numba", "cantools", "can", "matplotlib", "asammdf", "textual",
+            "rich")
 
 
 def _imported_by(code: str) -> set[str]:
@@ -41,7 +42,7 @@ def test_help_lists_every_group_and_version_prints(capsys):
     commands = set(parser._subparsers._group_actions[0].choices)
     assert {"cycle", "sweep", "mbt", "heat-release", "identify", "estimate",
             "evaluate-estimator", "study", "run", "plant", "ecu", "host", "testcell",
-            "record", "busload"} == commands
+            "record", "busload", "monitor"} == commands
 
 
 def test_every_former_python_m_tool_is_a_study_kind():

@@ -3,13 +3,14 @@
 The work is :mod:`ionspark.monitor`'s: the bus is opened as a run opens it
 (:func:`ionspark.lab.buses.open_bus`: a failure is one line, exit 2), read in a
 thread, and the textual dashboard draws snapshots of what it heard. ``--snapshot S``
-listens S seconds and prints one snapshot instead (text, or JSON with ``--json``),
-for scripts and for a terminal that is not one.
+listens S seconds (or until interrupted) and prints one snapshot instead (text, or
+JSON with ``--json``), for scripts and for a terminal that is not one.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 
@@ -34,7 +35,8 @@ def add_subparser(sub) -> None:
     p.add_argument("--history", type=positive_int, default=200, metavar="N",
                    help="cycles per cylinder the strip chart keeps (default 200)")
     p.add_argument("--snapshot", type=positive_float, metavar="S",
-                   help="no dashboard: listen S seconds, print one snapshot, exit")
+                   help="no dashboard: listen S seconds (or until Ctrl-C/SIGINT), print "
+                        "one snapshot, exit")
     p.add_argument("--json", action="store_true", help="with --snapshot: print it as JSON")
     p.set_defaults(handler=_do_monitor)
 
@@ -60,7 +62,10 @@ def _do_monitor(args: argparse.Namespace):
     try:
         listener.start()
         if args.snapshot is not None:
-            time.sleep(args.snapshot)
+            print(f"ionspark monitor: listening on {describe_bus(cfg)} for {args.snapshot:g} s"
+                  " (Ctrl-C: the snapshot now)", file=sys.stderr, flush=True)
+            with contextlib.suppress(KeyboardInterrupt):  # an interrupt: the snapshot now
+                time.sleep(args.snapshot)
             snap = listener.snapshot()
             if args.json:
                 return snap
