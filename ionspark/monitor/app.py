@@ -16,6 +16,7 @@ from rich.text import Text
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Vertical
+from textual.widget import Widget
 from textual.widgets import DataTable, Footer, Sparkline, Static
 
 from ionspark.monitor.listen import BusListener
@@ -36,8 +37,30 @@ _STATUS_STYLE = {"running": "green", "degraded": "yellow", "stopping": "cyan",
 _SERIES_STYLE = {"─": "yellow", "×": "red", "•": "bold cyan"}
 
 
-class StripChart(Static):
+def _fill(table: DataTable, rows: list[tuple[str, list]]) -> None:
+    """Put ``rows`` (key, cells) in ``table``: the cells that changed are updated in place
+    (no new layout, unlike clearing and adding), a new key adds its row."""
+    columns = list(table.columns)
+    for key, cells in rows:
+        if key not in table.rows:
+            table.add_row(*cells, key=key)
+            continue
+        old = table.get_row(key)
+        for column, value, was in zip(columns, cells, old, strict=True):
+            if str(value) != str(was) or getattr(value, "style", None) != getattr(
+                    was, "style", None):
+                table.update_cell(key, column, value)
+
+
+class StripChart(Widget):
     """PPP reference, truth and estimate of one cylinder, one column per cycle."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self._text = Text()
+
+    def render(self) -> Text:
+        return self._text
 
     def show(self, history: list[dict], cylinder: int | None) -> None:
         width = max(self.size.width - 8, 10)
@@ -46,18 +69,31 @@ class StripChart(Static):
         rows, lo, hi = chart_rows(series, width, height)
         text = Text()
         for i, row in enumerate(rows):
-            label = f"{hi:6.1f}° " if i == 0 else f"{lo:6.1f}° " if i == len(rows) - 1 \
-                else " " * 8
-            text.append(label if hi == hi else " " * 8, style="dim")  # NaN: no data
-            for ch in row:
-                text.append(ch, style=_SERIES_STYLE.get(ch, ""))
+            label = " " * 8
+            if hi == hi:  # not NaN: there is data
+                label = f"{hi:6.1f}° " if i == 0 else f"{lo:6.1f}° " if i == len(rows) - 1 \
+                    else label
+            text.append(label, style="dim")
+            for run in _runs(row):  # one span per run of one marker
+                text.append(run, style=_SERIES_STYLE.get(run[0], ""))
             text.append("\n")
         legend = "   ".join(f"{m} {label}" for _, m, label in CHART_SERIES)
         first = history[0]["cycle"] if history else "-"
         last = history[-1]["cycle"] if history else "-"
         text.append(f"cylinder {cylinder if cylinder is not None else '-'}, cycles {first}"
                     f"..{last}   {legend}", style="dim")
-        self.update(text)
+        self._text = text
+        self.refresh()  # a repaint: its size does not change
+
+
+def _runs(row: str) -> list[str]:
+    out: list[str] = []
+    for ch in row:
+        if out and out[-1][0] == ch:
+            out[-1] += ch
+        else:
+            out.append(ch)
+    return out
 
 
 class MonitorApp(App):
@@ -116,16 +152,14 @@ class MonitorApp(App):
             bus += f"  {snap['bus_error']}"
         self.query_one("#bus", Static).update(f"{self.where}  {bus}".strip())
         self.query_one("#engine", Static).update(engine_line(snap))
-        table = self.query_one("#cylinders", DataTable)
-        table.clear()
-        for row in snap["cylinders"]:
-            table.add_row(*cylinder_cells(row), key=str(row["cylinder"]))
-        nodes = self.query_one("#nodes", DataTable)
-        nodes.clear()
+        _fill(self.query_one("#cylinders", DataTable),
+              [(str(r["cylinder"]), cylinder_cells(r)) for r in snap["cylinders"]])
+        rows = []
         for node in snap["nodes"]:
-            cells = node_cells(node)
+            cells: list = node_cells(node)
             cells[1] = Text(cells[1], style=_STATUS_STYLE.get(node["status"], "dim"))
-            nodes.add_row(*cells, key=node["node"])
+            rows.append((node["node"], cells))
+        _fill(self.query_one("#nodes", DataTable), rows)
         self.query_one("#faults", Static).update(f"faults  {faults_line(snap)}")
         if self.plot:
             self._plot(snap.get("history", {}))

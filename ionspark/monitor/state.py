@@ -43,8 +43,6 @@ FAULT_GROUPS = {
     "unknown_id": ("unknown_id",),
     "implausible": ("implausible",),
 }
-_PLOT_FIELDS = ("ppp_est_deg", "ppp_ref_deg", "ppp_ref_used_deg", "ppp_true_deg",
-                "spark_advance_deg")
 
 
 class _Node:
@@ -241,12 +239,14 @@ class MonitorState:
             row.update(mfb50_true_deg=math.nan if mis else s["Mfb50"])
 
     # ------------------------------------------------------------ snapshot out
-    def reference(self, cycle: int) -> float:
-        """The PPP reference the test cell commanded for ``cycle`` (NaN: none heard)."""
+    def reference(self, cycle: int, commands: list | None = None) -> float:
+        """The PPP reference the test cell commanded for ``cycle`` (NaN: none heard);
+        ``commands``: :attr:`commands` sorted by their FromCycle, if the caller has them."""
         ref = math.nan
-        for from_cycle, what in sorted(self.commands, key=lambda c: c[0]):
-            if from_cycle <= cycle:
-                ref = what["PppReference"]
+        for from_cycle, what in commands or sorted(self.commands, key=lambda c: c[0]):
+            if from_cycle > cycle:
+                break
+            ref = what["PppReference"]
         return ref
 
     def _shown(self, row: dict) -> dict:
@@ -283,9 +283,14 @@ class MonitorState:
             "messages": dict(sorted(self.by_message.items())),
         }
         if history:
+            commands = sorted(self.commands, key=lambda c: c[0])
+            nan = math.nan
             snap["history"] = {
-                cyl: [{k: r.get(k, math.nan) for k in ("cycle", *_PLOT_FIELDS)}
-                      | {"ppp_ref_deg": self.reference(r["cycle"])} for r in hist]
+                cyl: [{"cycle": r["cycle"], "ppp_est_deg": r.get("ppp_est_deg", nan),
+                       "ppp_ref_deg": self.reference(r["cycle"], commands),
+                       "ppp_ref_used_deg": r.get("ppp_ref_used_deg", nan),
+                       "ppp_true_deg": r.get("ppp_true_deg", nan),
+                       "spark_advance_deg": r.get("spark_advance_deg", nan)} for r in hist]
                 for cyl, hist in sorted(self.history.items())}
         return snap
 
