@@ -21,6 +21,7 @@ import argparse
 import asyncio
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -94,31 +95,77 @@ def _monitor_cpu(seconds: float, run_argv: list[str] | None) -> tuple[float, dic
                            text=True)
     mon.stderr.readline()  # listening
     run = subprocess.Popen(run_argv) if run_argv else None
-    out = mon.stdout.read()
-    _, status, usage = os.wait4(mon.pid, 0)
     if run is not None:
         run.wait()
+        mon.send_signal(signal.SIGINT)  # the snapshot now, at the run's end
+    out = mon.stdout.read()
+    _, _, usage = os.wait4(mon.pid, 0)
     return usage.ru_utime + usage.ru_stime, json.loads(out)
 
 
+def _dashboard_cpu(run_argv: list[str] | None, seconds: float = 2.0) -> float:
+    """CPU seconds of the dashboard (``--plot``, redrawn 4 times a second) in a pseudo
+    terminal, from its start to ``q`` after the run (or ``seconds`` without one)."""
+    import pty
+    import select
+
+    pid, fd = pty.fork()
+    if pid == 0:  # the child: the dashboard on the pty
+        os.execvp(sys.executable, [sys.executable, "-m", "ionspark", "monitor", "--plot",
+                                   "--interface", "udp_multicast", "--channel", GROUP])
+
+    def drain(until: float) -> None:  # read its screen, or it blocks writing
+        while time.monotonic() < until:
+            if select.select([fd], [], [], 0.05)[0]:
+                try:
+                    os.read(fd, 1 << 16)
+                except OSError:
+                    return
+
+    drain(time.monotonic() + 4.0)  # its start
+    if run_argv:
+        run = subprocess.Popen(run_argv)
+        while run.poll() is None:
+            drain(time.monotonic() + 0.2)
+    else:
+        drain(time.monotonic() + seconds)
+    os.write(fd, b"q")
+    drain(time.monotonic() + 1.0)
+    _, _, usage = os.wait4(pid, 0)
+    os.close(fd)
+    return usage.ru_utime + usage.ru_stime
+
+
 def live(rpm: float, seconds: float) -> dict:
-    idle_cpu, _ = _monitor_cpu(2.0, None)
     with tempfile.TemporaryDirectory() as d:
-        cycles = int(rpm / 120 * (seconds + 4))
+        cycles = int(rpm / 120 * seconds)
         argv = [sys.executable, "-m", "ionspark", "run", "--scenario", "controller-on",
                 "--pace", "realtime", "--cylinders", "4", "--rpm", str(rpm), "--cycles",
                 str(cycles), "--interface", "udp_multicast", "--channel", GROUP,
                 "--no-plots", "--quiet", "--out", d]
-        cpu, snap = _monitor_cpu(seconds, argv)
-        summary = json.loads((Path(d) / "summary.json").read_text())
+
+        def misses() -> list:
+            summary = json.loads((Path(d) / "summary.json").read_text())
+            return [summary["complete"], summary["deadline_misses"]]
+
+        subprocess.run(argv, check=True)
+        alone = misses()
+        idle_cpu, _ = _monitor_cpu(2.0, None)
+        cpu, snap = _monitor_cpu(seconds + 60, argv)
+        beside = misses()
+        idle_dash = _dashboard_cpu(None, seconds)
+        dash = _dashboard_cpu(argv)
+        with_dash = misses()
+    heard_s = snap["t_s"]  # from its first frame to the snapshot (the run's end)
     busy = cpu - idle_cpu
-    heard_s = snap["t_s"]  # from its first frame to the snapshot
     return {"rpm": rpm, "seconds": round(heard_s, 2), "frames": snap["frames"],
             "frames_per_s": snap["frames"] / heard_s, "monitor_cpu_s": round(cpu, 3),
             "startup_cpu_s": round(idle_cpu, 3),
             "cpu_share_of_one_core": round(busy / heard_s, 4),
             "us_per_frame": round(busy / max(snap["frames"], 1) * 1e6, 1),
-            "run_complete": summary["complete"], "deadline_misses": summary["deadline_misses"]}
+            "dashboard_cpu_share_of_one_core": round((dash - idle_dash) / heard_s, 4),
+            "run_alone": alone, "run_beside_snapshot": beside,
+            "run_beside_dashboard": with_dash}
 
 
 def main() -> None:
@@ -144,10 +191,12 @@ def main() -> None:
     if not args.no_live:
         out["live"] = r = live(args.rpm, args.seconds)
         print(f"beside a real-time run (4 cyl, {args.rpm:g} rpm, udp_multicast): "
-              f"{r['frames_per_s']:.0f} frames/s, monitor CPU "
-              f"{100 * r['cpu_share_of_one_core']:.1f} %"
-              f" of one core ({r['us_per_frame']} µs/frame, start-up excluded); run complete "
-              f"{r['run_complete']}, deadline misses {r['deadline_misses']}")
+              f"{r['frames_per_s']:.0f} frames/s; --snapshot: "
+              f"{100 * r['cpu_share_of_one_core']:.1f} % of one core ({r['us_per_frame']} "
+              f"µs/frame, start-up excluded); the dashboard with --plot: "
+              f"{100 * r['dashboard_cpu_share_of_one_core']:.1f} %")
+        for k in ("run_alone", "run_beside_snapshot", "run_beside_dashboard"):
+            print(f"  {k.replace('_', ' ')}: complete {r[k][0]}, deadline misses {r[k][1]}")
     print(json.dumps(out))
 
 
