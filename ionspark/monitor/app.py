@@ -171,8 +171,11 @@ class MonitorApp(App):
         rows = history.get(self.chart_cylinder, [])
         self.query_one("#chart", StripChart).show(rows, self.chart_cylinder)
         spark = [r["spark_advance_deg"] for r in rows if r["spark_advance_deg"]
-                 == r["spark_advance_deg"]]
-        self.query_one("#spark", Sparkline).data = spark[-max(self.size.width - 10, 10):]
+                 == r["spark_advance_deg"]][-max(self.size.width - 10, 10):]  # not NaN
+        self.query_one("#spark", Sparkline).data = spark
+        self.query_one("#spark-label", Static).update(
+            f"spark advance, °BTDC: {min(spark):.2f} .. {max(spark):.2f}" if spark
+            else "spark advance, °BTDC")
 
     def action_toggle_plot(self) -> None:
         self.plot = not self.plot
