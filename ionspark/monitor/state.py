@@ -115,6 +115,12 @@ class MonitorState:
     def on_frame(self, msg: can.Message, now: float) -> None:
         """One received frame, at ``now`` (the caller's clock, s). Never raises for
         what a frame holds: what it cannot use is counted."""
+        try:
+            self._on_frame(msg, now)
+        except Exception:  # noqa: BLE001 - a live view must outlive any frame
+            self.faults.count("decode_error", f"0x{msg.arbitration_id:X}")
+
+    def _on_frame(self, msg: can.Message, now: float) -> None:
         self.frames += 1
         if self.first_at is None:
             self.first_at = now
