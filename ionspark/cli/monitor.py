@@ -16,6 +16,7 @@ import time
 
 from ionspark.cli.args import UsageError, positive_float, positive_int
 from ionspark.cli.run import add_bus_options
+from ionspark.scenario import PACES
 
 #: Seconds between two redraws of the dashboard (``--period``).
 DEFAULT_PERIOD_S = 0.25
@@ -29,7 +30,7 @@ def add_subparser(sub) -> None:
                         "and spark advance over the last cycles (c: next cylinder)")
     p.add_argument("--period", type=positive_float, default=DEFAULT_PERIOD_S, metavar="S",
                    help=f"seconds between redraws (default {DEFAULT_PERIOD_S:g})")
-    p.add_argument("--pace", choices=("realtime", "lockstep"), default="realtime",
+    p.add_argument("--pace", choices=PACES, default="realtime",
                    help="the run's pacing: a node silent for its dead-peer time is shown "
                         "lost (realtime 2 s, the default; lockstep 30 s)")
     p.add_argument("--history", type=positive_int, default=200, metavar="N",
