@@ -351,6 +351,7 @@ def test_the_command_fails_in_one_line(capsys, monkeypatch, argv, said):
 def test_the_monitor_beside_a_run_on_vcan(vcan_channel, tmp_path):
     """`ionspark monitor --snapshot` as its own process beside `ionspark run` on vcan0,
     interrupted after the run: it saw both cylinders' last cycle, every node, no fault."""
+    import select
     import signal
 
     sc = guest_scenario(tmp_path / "sc.toml", 60, 10)
@@ -359,7 +360,9 @@ def test_the_monitor_beside_a_run_on_vcan(vcan_channel, tmp_path):
          "--channel", vcan_channel, "--pace", "lockstep", "--snapshot", "900", "--json"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        ready = monitor.stderr.readline()  # once its bus is open (a guest: tens of s)
+        # its line once its bus is open (an emulated guest: tens of seconds of imports)
+        assert select.select([monitor.stderr], [], [], 300)[0], "the monitor never started"
+        ready = monitor.stderr.readline()
         assert "listening on socketcan" in ready, ready
         rc = ionspark.cli.main(["run", "--scenario", sc, "--cylinders", "2", "--interface",
                                 "socketcan", "--channel", vcan_channel, "--no-plots",
