@@ -74,6 +74,7 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
                           "fd": cfg.get("fd"), "spawn": spawn}
     else:
         summary = run_processes(args, sc, out_dir, not args.quiet, timeout, configs)
+    summary["settings"] = opts.node_settings()  # what a replay of can.log rebuilds
     write_results(summary, out_dir, plots=not args.no_plots and summary["cycles"] > 0)
     return summary, out_dir
 

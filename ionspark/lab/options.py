@@ -22,6 +22,11 @@ ROLES = ("recorder", "testcell", "host", "ecu", "plant")
 SPAWN_MODES = ("fork", "exec", "threads")
 #: Nodes ``restart`` may start again (a new plant would be a new experiment).
 RESTARTABLE = ("ecu", "host", "testcell", "recorder")
+#: The settings that decide how a run's nodes are built: summary.json keeps them
+#: (``settings``), so that :mod:`ionspark.replay` builds a node as the run did.
+NODE_SETTINGS = ("scenario", "pace", "cycles", "rpm", "seed", "controller", "gain",
+                 "trim_calibration", "cylinders", "firing_order", "pressure_cylinders",
+                 "classic")
 
 
 @dataclass
@@ -69,6 +74,17 @@ class RunOptions:
             raise ValueError(f"spawn {self.spawn!r} is not one of {', '.join(SPAWN_MODES)}")
         if self.restart is not None:
             parse_restart(self.restart)
+
+    def node_settings(self) -> dict:
+        """The :data:`NODE_SETTINGS` of this run (None: the scenario's), a scenario or
+        calibration file as an absolute path (a replay may run elsewhere)."""
+        from pathlib import Path
+
+        out = {k: getattr(self, k) for k in NODE_SETTINGS}
+        for key in ("scenario", "trim_calibration"):
+            if out[key] and Path(out[key]).is_file():
+                out[key] = str(Path(out[key]).absolute())
+        return out
 
     @classmethod
     def from_namespace(cls, ns) -> RunOptions:
