@@ -33,10 +33,10 @@ def replay_figure(role: str, rows: list[dict], path: str | Path, title: str = ""
         if column == "ppp_est_deg" and any(math.isfinite(r["ppp_true_deg"]) for r in rows):
             ax.plot(cycles, [r["ppp_true_deg"] for r in rows], ".", color="0.6", ms=3,
                     label="true PPP (PlantTruth)")
-        ax.plot(cycles, [r[f"recorded_{column}"] for r in rows], "-", color="tab:red", lw=1.2,
-                label="recorded")
-        ax.plot(cycles, [r[f"replayed_{column}"] for r in rows], "--", color="tab:blue",
-                lw=1.2, label="replayed")
+        ax.plot(cycles, [r[f"recorded_{column}"] for r in rows], "o-", color="tab:red", lw=1.0,
+                ms=3, label="recorded")
+        ax.plot(cycles, [r[f"replayed_{column}"] for r in rows], "x--", color="tab:blue",
+                lw=1.0, ms=4, label="replayed")
         ax.set_ylabel(LABELS.get(column, column))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
