@@ -18,6 +18,7 @@ first use, so ``import ionspark`` itself loads no numerics)::
 * :func:`simulate_cycle` -> :class:`SimulatedCycle`; :func:`estimate`,
   :func:`estimator_names`.
 * :func:`study_efficiency`, :func:`study_range`, :func:`study_descriptors`.
+* :func:`replay_log` -> :class:`ReplayResult`: a recorded log into the host or the ECU.
 
 Errors a user can cause are ``ValueError``s with a one-line message
 (:class:`LaunchError`, :class:`ScenarioError`, the plant's range checks), and an
@@ -38,6 +39,8 @@ from ionspark.api.experiment import LoopWarning as LoopWarning
 from ionspark.api.experiment import Result as Result
 from ionspark.api.experiment import run_experiment as run_experiment
 from ionspark.api.experiment import scenario_names as scenario_names
+from ionspark.api.replay import ReplayResult as ReplayResult
+from ionspark.api.replay import replay_log as replay_log
 from ionspark.api.studies import study_descriptors as study_descriptors
 from ionspark.api.studies import study_efficiency as study_efficiency
 from ionspark.api.studies import study_range as study_range

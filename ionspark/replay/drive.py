@@ -144,8 +144,8 @@ def replay_on_bus(node, frames: list[can.Message], open_bus: Callable[[], can.Bu
 
     ``open_bus`` opens one connection to the bus (called twice: the player's and
     the node's). The node is started first and the log is played once it has
-    sent its first frame; it is stopped ``drain_s`` after the last frame played
-    and its last answer."""
+    sent its first frame; it is stopped once ``drain_s`` passed after the last
+    frame played without an answer from it (its heartbeat aside)."""
     from dbc.runtime import NodeRunner, start_thread
 
     out = Drive("bus")
@@ -175,11 +175,17 @@ def replay_on_bus(node, frames: list[can.Message], open_bus: Callable[[], can.Bu
                 out.fed += 1
             except can.CanError:
                 out.not_sent += 1
-        last, quiet_since = len(out.sent), time.monotonic()
+        # its heartbeat goes on for ever: the drain ends when its answers stop
+        beat = node.rx.contract.heartbeat(node.dbc_node).frame_id
+
+        def answers() -> int:
+            return sum(1 for m in out.sent if m.arbitration_id != beat)
+
+        last, quiet_since = answers(), time.monotonic()
         while thread.is_alive() and time.monotonic() - quiet_since < drain_s:
-            time.sleep(0.01)
-            if len(out.sent) != last:
-                last, quiet_since = len(out.sent), time.monotonic()
+            time.sleep(0.02)
+            if answers() != last:
+                last, quiet_since = answers(), time.monotonic()
     finally:
         stop.set()
         thread.join(5.0)
