@@ -96,8 +96,8 @@ def _read_whole(path: Path, out: LogFrames) -> None:
                 out.frames.append(msg)
     except Exception as exc:  # noqa: BLE001 - every reader fails its own way on bad input
         out.count("unreadable_rest")
-        out.notes.append(f"cannot read {path.name} past frame {len(out.frames)} "
-                         f"({type(exc).__name__}: {exc}); the frames before it are replayed")
+        out.notes.append(f"{path.name} unreadable after frame {len(out.frames)} "
+                         f"({type(exc).__name__}: {exc})")
 
 
 def _read_candump(path: Path, out: LogFrames) -> None:

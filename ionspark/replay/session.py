@@ -59,6 +59,8 @@ def run_replay(log: str | Path, role: str = "host", *, overrides: dict | None = 
     (one line) when nothing could be replayed."""
     if log_format not in LOG_FORMATS:
         raise ReplayError(f"log format {log_format!r} is not one of {', '.join(LOG_FORMATS)}")
+    if out_dir is not None:  # a failed replay leaves no older result looking like its own
+        _remove_outputs(Path(out_dir))
     frames = read_log(log)
     audit_frames(frames)
     setup = node_setup(frames, role, overrides, estimator)
@@ -142,6 +144,12 @@ def _atomic(path: Path, write: Callable[[Path], None]) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _remove_outputs(out_dir: Path) -> None:
+    """An older replay's results in ``out_dir``: they never look like this one's."""
+    for name in (SUMMARY, TABLE, FIGURE, *(f"{FRAMES}.{f}" for f in LOG_FORMATS)):
+        (out_dir / name).unlink(missing_ok=True)
+
+
 def _write_frames(path: Path, frames: list[can.Message]) -> None:
     with can.Logger(str(path)) as writer:
         for msg in frames:
@@ -156,10 +164,7 @@ def write_outputs(out: ReplayOutcome, role: str, out_dir: Path, log_format: str 
     from ionspark.jsonable import jsonable
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = {"summary": SUMMARY, "table": TABLE, "figure": FIGURE,
-             **{f"frames.{f}": f"{FRAMES}.{f}" for f in LOG_FORMATS}}
-    for name in names.values():  # an older replay's results never look like this one's
-        (out_dir / name).unlink(missing_ok=True)
+    _remove_outputs(out_dir)
     files = {"frames": out_dir / f"{FRAMES}.{log_format}", "table": out_dir / TABLE}
     _atomic(files["frames"], lambda p: _write_frames(p, out.frames))
     text = io.StringIO()
