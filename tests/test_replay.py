@@ -117,6 +117,8 @@ def test_another_estimator_is_a_what_if_with_a_table_and_a_figure(fd_log, tmp_pa
     d = r.summary["differences"]
     assert d["ppp_est_deg"]["cycles"] > 10 and d["ppp_est_deg"]["max_abs_diff"] > 0.1
     assert d["correction_deg"]["max_abs_diff"] > 0.0
+    truth = d["ppp_est_minus_true"]  # both estimators against the log's PlantTruth
+    assert truth["recorded"]["cycles"] > 10 and truth["replayed"]["rms_deg"] > 0.0
     assert any(row["ppp_est_diff_deg"] != 0.0 for row in r.rows)
     assert r.files["figure"].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with open(r.files["table"], newline="") as f:

@@ -48,9 +48,14 @@ def _report(s: dict) -> None:
         d = s["differences"]
         parts = [f"{k.removesuffix('_deg').replace('_', ' ')} max |diff| "
                  f"{_f(v['max_abs_diff'])} (rms {_f(v['rms_diff'])}, {v['cycles']} cycles)"
-                 for k, v in d.items() if isinstance(v, dict)]
+                 for k, v in d.items() if isinstance(v, dict) and "max_abs_diff" in v]
         print(f"ionspark replay: what-if {what}: {'; '.join(parts)}; status changed in "
               f"{d['status_changed']} cycle(s)", file=sys.stderr)
+        truth = d.get("ppp_est_minus_true")
+        if truth and truth["recorded"]["cycles"]:
+            said = "; ".join(f"{side} mean {_f(t['mean_deg'])}, rms {_f(t['rms_deg'])} "
+                             f"({t['cycles']} cycles)" for side, t in truth.items())
+            print(f"ionspark replay: PPP estimate - true PPP: {said}", file=sys.stderr)
 
 
 def _do_replay(args: argparse.Namespace):

@@ -160,9 +160,16 @@ def compare(role: str, log_frames: list[can.Message], replayed: list[can.Message
     return frames, rows
 
 
+def _moments(values: list[float]) -> dict:
+    d = [x for x in values if math.isfinite(x)]
+    return {"cycles": len(d), "mean_deg": sum(d) / len(d) if d else None,
+            "rms_deg": math.sqrt(sum(x * x for x in d) / len(d)) if d else None}
+
+
 def differences(role: str, rows: list[dict]) -> dict:
     """Per compared value: cycles with both, max |diff|, mean and RMS diff (None
-    where no cycle has both); and the cycles whose status changed."""
+    where no cycle has both); the host's PPP estimates against the true PPP
+    (recorded and replayed: cycles, mean, RMS); the cycles whose status changed."""
     out: dict = {}
     for column, _ in ANSWERS[role].values:
         key = f"{column.removesuffix('_deg')}_diff_deg"
@@ -171,6 +178,10 @@ def differences(role: str, rows: list[dict]) -> dict:
                        "max_abs_diff": max((abs(x) for x in d), default=None),
                        "mean_diff": sum(d) / len(d) if d else None,
                        "rms_diff": math.sqrt(sum(x * x for x in d) / len(d)) if d else None}
+    if role == "host":  # each estimate against the truth of the log's PlantTruth frames
+        out["ppp_est_minus_true"] = {
+            side: _moments([r[f"{side}_ppp_est_deg"] - r["ppp_true_deg"] for r in rows])
+            for side in ("recorded", "replayed")}
     out["status_changed"] = sum(1 for r in rows if r["recorded_status"] and r["replayed_status"]
                                 and r["recorded_status"] != r["replayed_status"])
     return out
