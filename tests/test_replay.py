@@ -211,3 +211,32 @@ def test_the_command_line_knows_the_formats_python_can_reads():
     from ionspark.replay.logs import LOG_FORMATS
 
     assert LOG_FORMATS == _FORMATS
+
+
+def test_another_gain_is_a_what_if_that_check_refuses(fd_log, capsys):
+    rc, said = _main(capsys, fd_log, "--gain", 0.2, "--json", "--no-plots")
+    assert rc == 0, said.err
+    summary = json.loads(said.out)
+    assert summary["what_if"] == {"gain": [0.1, 0.2]}
+    assert summary["differences"]["correction_deg"]["max_abs_diff"] > 0.0
+    assert summary["differences"]["ppp_est_deg"]["max_abs_diff"] == 0.0  # same estimator
+    rc, said = _main(capsys, fd_log, "--gain", 0.2, "--check", "--quiet")
+    assert rc == 2 and said.err.count("\n") == 1 and "--check" in said.err, said.err
+
+
+def test_an_older_summary_names_only_the_scenario(fd_log, tmp_path, capsys):
+    """A summary.json without ``settings``: the scenario and pace from it, the rest
+    the scenario's and the log's (its one cylinder), said in one note."""
+    summary = json.loads((fd_log.parent / "summary.json").read_text())
+    scenario = summary["settings"]["scenario"]
+    del summary["settings"]
+    summary["scenario"] = scenario
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    log = tmp_path / "can.log"
+    log.write_bytes(fd_log.read_bytes())
+    rc, said = _main(capsys, log, "--json", "--no-plots")
+    assert rc == 0, said.err
+    s = json.loads(said.out)
+    assert s["settings"]["source"] == "summary.json (scenario only)"
+    assert s["settings"]["cylinders"] == [1] and s["all_identical"]
+    assert "an older run" in said.err
