@@ -52,7 +52,10 @@ LOG_FORMATS = {
     ".blf": "Vector binary logging format: CANalyzer, CANoe",
     ".mf4": "ASAM MDF 4 bus logging: CANape, INCA, asammdf",
 }
-# (python-can's TRC writer drops CAN FD frames and its CSV forgets which were FD)
+#: ... and the formats only read (python-can's TRC writer drops CAN FD frames, its CSV
+#: keeps no FD flag: ``ionspark replay`` restores it from the length).
+READ_FORMATS = {**LOG_FORMATS, ".trc": "PEAK trace: PCAN-View, PCAN-Explorer",
+                ".csv": "python-can's CSV"}
 
 
 def check_log_name(name: str) -> str | None:
@@ -134,14 +137,15 @@ class LogFile:
 
 
 def read_log(path: str | Path) -> Iterator[can.Message]:
-    """The frames of a log in any format of :data:`LOG_FORMATS` (gzip'd ``.log.gz``
+    """The frames of a log in any format of :data:`READ_FORMATS` (gzip'd ``.log.gz``
     too), in file order; ``ValueError`` in one line for one that cannot be read."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".gz":
         suffix = Path(path.stem).suffix.lower()
-    if suffix not in LOG_FORMATS:
-        raise ValueError(check_log_name(path.name))
+    if suffix not in READ_FORMATS:
+        raise ValueError(f"{path}: unknown log format {suffix or '(no suffix)'!r} (python-can "
+                         f"reads {', '.join(READ_FORMATS)})")
     if not path.is_file():
         raise ValueError(f"{path}: no such log file")
     try:

@@ -33,7 +33,7 @@ def test_canplayer_replays_can_log_onto_vcan0_without_a_mapping(vcan_channel, tm
         dump = subprocess.Popen(["candump", "-L", vcan_channel], stdout=heard)
         try:
             time.sleep(1.0)  # candump says nothing when it listens: give it time to bind
-            # -t -g 1: a millisecond between frames (not the log's timing): no overrun in a slow guest
+            # -t -g 1: a frame a millisecond (not the log's timing): no overrun in a guest
             subprocess.run(["canplayer", "-t", "-g", "1", "-I", str(tmp_path / "can.log")],
                            check=True, timeout=120)
             deadline = time.monotonic() + 30

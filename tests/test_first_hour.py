@@ -25,7 +25,7 @@ from ionspark.lab import adapters, progress
 from ionspark.lab.compile_notice import NOTICE, CompileNotice
 from ionspark.lab.config import load_run
 from ionspark.lab.experiment import RESULT_FILES, START_ALLOWANCE_S, default_timeout_s
-from ionspark.lab.options import RunOptions
+from ionspark.lab.options import NODE_SETTINGS, RunOptions
 from ionspark.lab.summary import figure_title, write_results
 from ionspark.recorder import COLUMN_SIGNALS, COLUMNS
 
@@ -185,6 +185,7 @@ def test_the_figure_title_says_what_sets_the_run_apart(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     st = summary["settings"]
     assert (st["rpm"], st["gain"], st["seed"], st["controller"]) == (2500, 0.15, 7, "thesis")
+    assert set(NODE_SETTINGS) <= set(st)  # what ionspark replay rebuilds the nodes from
     title = figure_title(summary)
     for part in ("controller-on", "seed 7", "controller thesis", "C = 0.15", "2500 rpm",
                  "55 kPa", "estimator kullback"):

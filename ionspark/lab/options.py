@@ -22,6 +22,12 @@ ROLES = ("recorder", "testcell", "host", "ecu", "plant")
 SPAWN_MODES = ("fork", "exec", "threads")
 #: Nodes ``restart`` may start again (a new plant would be a new experiment).
 RESTARTABLE = ("ecu", "host", "testcell", "recorder")
+#: The settings that decide how a run's nodes are built: summary.json keeps them
+#: in ``settings`` (:func:`ionspark.lab.summary.run_settings`, as resolved from the
+#: scenario), so that :mod:`ionspark.replay` builds a node as the run did.
+NODE_SETTINGS = ("scenario", "pace", "cycles", "rpm", "seed", "controller", "gain",
+                 "trim_calibration", "cylinders", "firing_order", "pressure_cylinders",
+                 "classic")
 
 
 @dataclass

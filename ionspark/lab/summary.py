@@ -171,14 +171,18 @@ def run_settings(opts, sc, configs: dict, bus: dict) -> dict:
     runs apart in a figure's title and to build the same nodes again (``ionspark
     replay``). ``scenario`` is what the run was given (a shipped name or a file)."""
     plant, host, cell = configs["plant"], configs["host"], sc.testcell
+
+    def absolute(path: str | None) -> str | None:  # a replay may run elsewhere
+        return str(Path(path).absolute()) if path and Path(path).is_file() else path or None
+
     return {
-        "scenario": opts.scenario or sc.name, "pace": sc.pace, "engine_cycles": sc.cycles,
+        "scenario": absolute(opts.scenario) or sc.name, "pace": sc.pace, "cycles": sc.cycles,
         "seed": sc.seed, "cylinders": plant.cylinders, "firing_order": plant.firing_order,
         "pressure_cylinders": plant.pressure_cylinders,
         "rpm": cell.rpm, "map_kpa": cell.map_kpa, "ppp_ref_deg": cell.ppp_ref_deg,
         "controller_on": cell.controller, "timeline_steps": len(sc.timeline),
         "estimator": host.estimator, "controller": host.controller, "gain": host.gain,
-        "trim_calibration": host.trim_calibration or None,
+        "trim_calibration": absolute(host.trim_calibration),
         "classic": bool(opts.classic), "interface": bus["interface"],
         "channel": bus.get("channel"),
     }
