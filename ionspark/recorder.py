@@ -174,32 +174,9 @@ class RecorderNode(NodeBase):
         if row is None:  # its row is written: the frame is in can.log, and counted
             self._late(name)
             return []
+        row.update(row_fields(name, s, row))
         if name == "EngineState":
-            row.update(rpm=s["EngineSpeed"], map_kpa=s["ManifoldPressure"],
-                       water_on=int(s["WaterInjection"] > 0))
             self._close_through(row["cycle"] - self.open_cycles)
-        elif name == "EcuSpark":
-            row.update(spark_advance_deg=s["SparkAdvance"], correction_deg=s["Correction"],
-                       controller_on=int(s["ClosedLoop"]), ecu_status=ecu_status(s),
-                       deadline_miss=int(s["DeadlineMiss"]))
-        elif name == "HostCorrection":
-            ok = s["EstimateStatus"] == "ok"
-            row.update(ppp_est_deg=s["PppEstimate"] if ok else math.nan,
-                       estimate_status=s["EstimateStatus"],
-                       # the host's loop state (pc_host.loop_state); "none": not reported
-                       loop_state=s["LoopState"] if s["LoopState"] != "none" else None)
-        elif name == "HostReference":
-            row.update(ppp_ref_used_deg=s["PppReferenceUsed"],
-                       reference_trim_deg=s["ReferenceTrim"])
-        elif name == "PlantTruth":
-            mis = bool(s["Misfire"])
-            row.update(ppp_true_deg=s["PppTrue"], torque_nm=s["BrakeTorque"],
-                       imep_bar=s["Imep"], misfire=int(mis))
-        elif name == "PlantTruthBurn":
-            mis = row.get("misfire") == 1
-            row.update(mfb50_true_deg=math.nan if mis else s["Mfb50"],
-                       dtd_deg=math.nan if mis else s["FlameDevelopmentAngle"],
-                       dtb_deg=math.nan if mis else s["RapidBurnAngle"])
         return []
 
     def _cycle_field(self, name: str) -> tuple[str, int] | None:
@@ -308,6 +285,37 @@ def _differs(a: dict, b: dict) -> bool:
     """Two TestCellCommands command different things (their E2E counter and CRC,
     which every frame changes, and their FromCycle aside)."""
     return any(a[k] != b[k] for k in a if k not in ("Crc", "AliveCounter", "FromCycle"))
+
+
+def row_fields(name: str, s: dict, row: dict) -> dict:
+    """The cycle table's fields that message ``name`` (its decoded signals ``s``)
+    fills in a cylinder-cycle's ``row`` (which says whether that cycle misfired: no
+    burn angles then). The recorder's table and the live monitor's rows both."""
+    if name == "EngineState":
+        return {"rpm": s["EngineSpeed"], "map_kpa": s["ManifoldPressure"],
+                "water_on": int(s["WaterInjection"] > 0)}
+    if name == "EcuSpark":
+        return {"spark_advance_deg": s["SparkAdvance"], "correction_deg": s["Correction"],
+                "controller_on": int(s["ClosedLoop"]), "ecu_status": ecu_status(s),
+                "deadline_miss": int(s["DeadlineMiss"])}
+    if name == "HostCorrection":
+        ok = s["EstimateStatus"] == "ok"
+        return {"ppp_est_deg": s["PppEstimate"] if ok else math.nan,
+                "estimate_status": s["EstimateStatus"],
+                # the host's loop state (pc_host.loop_state); "none": not reported
+                "loop_state": s["LoopState"] if s["LoopState"] != "none" else None}
+    if name == "HostReference":
+        return {"ppp_ref_used_deg": s["PppReferenceUsed"],
+                "reference_trim_deg": s["ReferenceTrim"]}
+    if name == "PlantTruth":
+        return {"ppp_true_deg": s["PppTrue"], "torque_nm": s["BrakeTorque"],
+                "imep_bar": s["Imep"], "misfire": int(bool(s["Misfire"]))}
+    if name == "PlantTruthBurn":
+        mis = row.get("misfire") == 1
+        return {"mfb50_true_deg": math.nan if mis else s["Mfb50"],
+                "dtd_deg": math.nan if mis else s["FlameDevelopmentAngle"],
+                "dtb_deg": math.nan if mis else s["RapidBurnAngle"]}
+    return {}
 
 
 def resolution_decimals(signal) -> int:

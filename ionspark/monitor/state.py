@@ -24,7 +24,7 @@ from dbc import FaultCounters, bus_load, extend_cycle, extend_from_cycle, load_c
 from dbc.busload import frame_seconds
 from dbc.e2e import Checker
 from dbc.peers import dead_after_s, heartbeat_period_s
-from ionspark.recorder import ecu_status
+from ionspark.recorder import row_fields
 
 #: Cycles of each cylinder kept open for late frames (the recorder keeps 64; a live
 #: view only needs the newest few).
@@ -213,36 +213,17 @@ class MonitorState:
         elif cycle <= newest - OPEN_ROWS:
             return  # too late for a live view
         row = self.rows[cyl].setdefault(cycle, {"cycle": cycle, "cylinder": cyl})
+        row.update(row_fields(name, s, row))
         if name == "EngineState":
-            row.update(rpm=s["EngineSpeed"], map_kpa=s["ManifoldPressure"],
-                       water_on=int(s["WaterInjection"] > 0))
             self.engine = {"cycle": cycle, "cylinder": cyl, "rpm": s["EngineSpeed"],
                            "map_kpa": s["ManifoldPressure"],
                            "water_pct": s["WaterInjection"]}
-        elif name == "EcuSpark":
-            row.update(spark_advance_deg=s["SparkAdvance"], correction_deg=s["Correction"],
-                       controller_on=int(s["ClosedLoop"]), ecu_status=ecu_status(s),
-                       deadline_miss=int(s["DeadlineMiss"]))
-        elif name == "HostCorrection":
-            ok = s["EstimateStatus"] == "ok"
-            row.update(ppp_est_deg=s["PppEstimate"] if ok else math.nan,
-                       estimate_status=s["EstimateStatus"],
-                       loop_state=s["LoopState"] if s["LoopState"] != "none" else None)
-            if not row.get("_in_history"):  # the host answered: the cycle is done
-                row["_in_history"] = True
-                hist = self.history.get(cyl)
-                if hist is None:
-                    hist = self.history[cyl] = deque(maxlen=self.history_len)
-                hist.append(row)
-        elif name == "HostReference":
-            row.update(ppp_ref_used_deg=s["PppReferenceUsed"],
-                       reference_trim_deg=s["ReferenceTrim"])
-        elif name == "PlantTruth":
-            row.update(ppp_true_deg=s["PppTrue"], torque_nm=s["BrakeTorque"],
-                       imep_bar=s["Imep"], misfire=int(s["Misfire"]))
-        elif name == "PlantTruthBurn":
-            mis = row.get("misfire") == 1
-            row.update(mfb50_true_deg=math.nan if mis else s["Mfb50"])
+        elif name == "HostCorrection" and not row.get("_in_history"):
+            row["_in_history"] = True  # the host answered: the cycle is done
+            hist = self.history.get(cyl)
+            if hist is None:
+                hist = self.history[cyl] = deque(maxlen=self.history_len)
+            hist.append(row)
 
     # ------------------------------------------------------------ snapshot out
     def reference(self, cycle: int, commands: list | None = None) -> float:
