@@ -55,6 +55,11 @@ def _do_monitor(args: argparse.Namespace):
 
     opts = RunOptions.from_namespace(args)
     cfg = bus_config(opts)
+    if opts.interface is None:  # the in-process bus: a run elsewhere is never heard there
+        print("ionspark monitor: note: no --interface: python-can's virtual bus of this "
+              "process, which no run in another process reaches; give the run's bus, e.g. "
+              "--interface socketcan --channel vcan0, or --interface udp_multicast",
+              file=sys.stderr)
     rates = known_bitrates(cfg)
     state = MonitorState(classic=args.classic, bitrate=rates[0] if rates else None,
                          data_bitrate=rates[1] if rates else None, pace=args.pace,
