@@ -63,5 +63,5 @@ class CompileNotice:
         event.unregister("numba:compile", self._listener)
         self._listener = None
         if self.started_at is not None and self.ended_at is not None and exc[0] is None:
-            print(f"ionspark: {self.compilations} numba kernel(s) compiled in "
-                  f"{self.ended_at - self.started_at:.0f} s", file=self.stream, flush=True)
+            print(f"ionspark: numba kernels compiled in {self.ended_at - self.started_at:.0f} s "
+                  f"({self.compilations} compilations)", file=self.stream, flush=True)
