@@ -27,8 +27,10 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--interface", help="python-can interface: virtual, socketcan, pcan, kvaser, "
                                        "vector, gs_usb, slcan, ... or 'config' (python-can's "
                                        "own: CAN_INTERFACE/CAN_CHANNEL, ~/.canrc, ...)")
-    g.add_argument("--channel", help="channel, e.g. vcan0 (default), can0, PCAN_USBBUS1; "
-                                     "with 'config', python-can's unless given")
+    g.add_argument("--channel", help="channel, e.g. vcan0 (default), can0, PCAN_USBBUS1, "
+                                     "/dev/ttyACM0, a multicast group (udp_multicast: "
+                                     "239.74.163.2 by default); with 'config', python-can's "
+                                     "unless given")
     g.add_argument("--classic", action="store_true", help="8-byte classic CAN buffers (no FD)")
     g.add_argument("--bitrate", type=int, help="nominal bit rate for real adapters")
     g.add_argument("--data-bitrate", type=int, help="CAN FD data bit rate for real adapters")
@@ -118,9 +120,10 @@ def add_subparser(sub) -> None:
                    help=f"seconds between --status lines (default {RunOptions.status_period:g})")
     p.add_argument("--spawn", choices=SPAWN_MODES,
                    help="how the nodes run on a real interface: fork (processes copied from "
-                        "this one, nothing imported twice; the default on socketcan, kvaser, "
-                        "vector, udp_multicast, socketcand), exec (each runs the `ionspark "
-                        "<node> ...` command), or threads (in this process, sharing one "
+                        "this one, nothing imported twice; the default on Linux on socketcan, "
+                        "kvaser, vector, udp_multicast, socketcand), exec (each runs the "
+                        "`ionspark <node> ...` command: the default there on macOS and "
+                        "Windows), or threads (in this process, sharing one "
                         "connection: the default on adapters that one process at a time can "
                         "open, e.g. slcan, gs_usb, pcan)")
     g = p.add_argument_group("supervision (nodes as processes only)")

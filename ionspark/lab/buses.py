@@ -40,6 +40,17 @@ can = _import_can()
 # ------------------------------------------------------------------ buses
 DEFAULT_CHANNEL = "vcan0"
 
+#: The multicast group of ``--interface udp_multicast`` when no channel is given:
+#: python-can's IPv4 group (administratively scoped, 239.0.0.0/8). Its own default
+#: is an IPv6 group, which a host or container without IPv6 multicast cannot join.
+UDP_MULTICAST_GROUP = "239.74.163.2"
+
+#: The extra that installs what an interface needs (python-can says only that a
+#: module is missing).
+EXTRAS = {"udp_multicast": ("msgpack", "udp"), "slcan": ("serial", "serial"),
+          "serial": ("serial", "serial"), "robotell": ("serial", "serial"),
+          "seeedstudio": ("serial", "serial")}
+
 
 CANFD_MTU = 72
 
@@ -69,7 +80,8 @@ def bus_config(args: RunOptions) -> dict:
         cfg["interface"] = iface
     # vcan0 by default where the name means something; an adapter picks its own
     # (pcan: PCAN_USBBUS1, ...) when there is no channel at all
-    default = DEFAULT_CHANNEL if cfg["interface"] in ("socketcan", "virtual") else None
+    default = {"socketcan": DEFAULT_CHANNEL, "virtual": DEFAULT_CHANNEL,
+               "udp_multicast": UDP_MULTICAST_GROUP}.get(cfg["interface"])
     cfg["channel"] = args.channel or cfg.get("channel") or default
     if cfg["channel"] is None:
         del cfg["channel"]
@@ -216,6 +228,26 @@ def rcvbuf_warning(bus: can.BusABC) -> str | None:
             f" the limit: sudo sysctl -w net.core.rmem_max={bus.rmem_max_needed}")
 
 
+def _missing_module(interface: str, exc: BaseException) -> bool:
+    """Did opening ``interface`` fail for lack of the module its extra installs?"""
+    if interface not in EXTRAS:
+        return False
+    module = EXTRAS[interface][0]
+    return (isinstance(exc, can.CanInterfaceNotImplementedError)
+            and (module in str(exc) or "serial" in str(exc)))
+
+
+def _multicast_problem(group: str | None, cause: OSError) -> str:
+    """What the socket error under python-can's "could not create or configure
+    socket" means for a multicast group, and what to do."""
+    text = f"{cause.strerror or cause}"
+    if cause.errno == 19:  # ENODEV: joining the group found no interface to join it on
+        return (f"{text}: no network interface routes multicast group {group}; give one a "
+                f"route (Linux: ip route add 224.0.0.0/4 dev lo keeps it on this machine) "
+                f"or name a group that is routed with --channel")
+    return text
+
+
 def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
     """A python-can bus from the command line (or python-can's own config); any
     failure is one line (a :class:`LaunchError`, exit 2) saying what to do. On
@@ -235,6 +267,11 @@ def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
             if cfg["interface"] == "socketcan" and getattr(exc, "errno", None) == 97:
                 hint = (" (this kernel has no SocketCAN: sudo modprobe can-raw, or run under "
                         ".ci/uml-vcan)")
+            elif _missing_module(cfg["interface"], exc):
+                module, extra = EXTRAS[cfg["interface"]]
+                hint = f" ({module} is missing: pip install 'ionspark[{extra}]')"
+            elif cfg["interface"] == "udp_multicast" and isinstance(exc.__cause__, OSError):
+                hint = f" ({_multicast_problem(cfg.get('channel'), exc.__cause__)})"
             elif said.records:
                 hint = f" (python-can: {said.text()})"
             error = f"{where}: {exc}{hint}"

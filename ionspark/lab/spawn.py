@@ -31,11 +31,15 @@ NODE_FILES = ("{}.json", "{}.stderr")
 
 
 def default_spawn(interface: str = "socketcan") -> str:
-    """Processes (forked where the OS can) on an interface many processes can open,
-    else threads sharing one connection through a :class:`~ionspark.lab.gateway.Gateway`."""
+    """Processes on an interface many processes can open, else threads sharing one
+    connection through a :class:`~ionspark.lab.gateway.Gateway`. The processes are
+    forked on Linux; elsewhere each runs the ``ionspark <node>`` command: Windows
+    cannot fork, and on macOS a process that has loaded system frameworks (numpy's
+    Accelerate, ...) is not safe to fork, which is why CPython's own
+    :mod:`multiprocessing` stopped forking there (3.8)."""
     if interface not in SHARED_INTERFACES:
         return "threads"
-    return "fork" if hasattr(os, "fork") else "exec"
+    return "fork" if sys.platform.startswith("linux") and hasattr(os, "fork") else "exec"
 
 
 def node_argv(role: str, args: RunOptions, out_dir: Path) -> list[str]:
