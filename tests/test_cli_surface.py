@@ -41,7 +41,7 @@ def test_help_lists_every_group_and_version_prints(capsys):
     commands = set(parser._subparsers._group_actions[0].choices)
     assert {"cycle", "sweep", "mbt", "heat-release", "identify", "estimate",
             "evaluate-estimator", "study", "run", "plant", "ecu", "host", "testcell",
-            "record", "busload"} == commands
+            "record", "busload", "slcan-pty"} == commands
 
 
 def test_every_former_python_m_tool_is_a_study_kind():

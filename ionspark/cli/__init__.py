@@ -27,7 +27,7 @@ def print_json(obj) -> None:
 
 #: The command groups, in the order ``ionspark --help`` lists them; each module has
 #: ``add_subparser(subparsers)`` and imports its libraries only in its handlers.
-GROUPS = ("engine", "traces", "estimate", "study", "run", "busload")
+GROUPS = ("engine", "traces", "estimate", "study", "run", "busload", "adapter")
 
 
 def build_parser() -> argparse.ArgumentParser:

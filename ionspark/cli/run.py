@@ -126,6 +126,11 @@ def add_subparser(sub) -> None:
                         "Windows), or threads (in this process, sharing one "
                         "connection: the default on adapters that one process at a time can "
                         "open, e.g. slcan, gs_usb, pcan)")
+    p.add_argument("--node-bus", action="append", metavar="NODE=INTERFACE[:CHANNEL]",
+                   help="run that node on an interface of its own, the others on --interface "
+                        "(repeatable; nodes as processes), e.g. host=slcan:/dev/ttyACM0 or "
+                        "ecu=pcan:PCAN_USBBUS1: one node on an adapter wired to the others' "
+                        "bus (docs/hil.md)")
     g = p.add_argument_group("supervision (nodes as processes only)")
     g.add_argument("--keep-going", action="store_true",
                    help="a node that dies does not stop the run: the others go on without it "

@@ -54,6 +54,10 @@ def run(opts: RunOptions) -> tuple[dict, Path]:
         print(f"ionspark run: {sc.name} ({sc.pace}, {sc.cycles} cycles x "
               f"{configs['plant'].cylinders} cylinder(s)) on {where} -> {out_dir}",
               file=sys.stderr)
+    if args.node_bus and spawn == "threads":
+        raise LaunchError("a node on its own bus (--node-bus) runs as its own process: the "
+                          "others need an interface that crosses processes (socketcan, "
+                          "udp_multicast, ...) and --spawn fork or exec")
     if spawn == "threads" and (args.keep_going or args.restart):
         raise LaunchError("--keep-going and --restart supervise node processes; here the nodes "
                          "run as threads of one process (use --interface socketcan ... with "

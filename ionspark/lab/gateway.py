@@ -12,6 +12,51 @@ import time
 from ionspark.lab.buses import can
 
 
+class EchoFilter:
+    """Tells our own frames coming back from an interface that hands a sender its own
+    frames (udp_multicast, adapters that echo TX) from new ones: each frame sent in the
+    last second is remembered by ID and data and matched once. Not ``is_rx``:
+    SocketCAN clears it on every frame sent from this host."""
+
+    def __init__(self, memory_s: float = 1.0):
+        self.memory_s = memory_s
+        self.dropped = 0
+        self._sent: dict[tuple, collections.deque] = {}
+        self._sent_at: collections.deque = collections.deque()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def _key(msg: can.Message) -> tuple:
+        return msg.arbitration_id, msg.is_extended_id, bytes(msg.data)
+
+    def remember(self, msg: can.Message) -> None:
+        """``msg`` is being sent (call it before: the echo may be back before
+        ``send`` returns)."""
+        now, key = time.monotonic(), self._key(msg)
+        with self._lock:
+            self._sent.setdefault(key, collections.deque()).append(now)
+            self._sent_at.append((now, key))
+            while self._sent_at and now - self._sent_at[0][0] > self.memory_s:
+                t, old = self._sent_at.popleft()
+                times = self._sent.get(old)
+                if times and times[0] <= t:
+                    times.popleft()  # never echoed: forget it
+                if not times:
+                    self._sent.pop(old, None)
+
+    def is_echo(self, msg: can.Message) -> bool:
+        """Is ``msg`` (from the interface) one of ours coming back? (Counted in
+        :attr:`dropped`.)"""
+        key = self._key(msg)
+        with self._lock:
+            times = self._sent.get(key)
+            if not times:
+                return False
+            times.popleft()
+        self.dropped += 1
+        return True
+
+
 class Gateway:
     """Joins the node threads' in-process virtual bus to one real bus: every frame a
     node sends goes out on the interface, every frame from it (other devices, a
@@ -23,12 +68,8 @@ class Gateway:
 
         self.real, self.stop = real, stop
         self.virtual = SharedFrameVirtualBus(channel=channel, receive_own_messages=False)
-        self.to_bus = self.from_bus = self.send_errors = self.echoes = 0
-        # Frames sent in the last second, for interfaces that hand a sender its own
-        # frames back (udp_multicast, adapters that echo TX): not a new frame.
-        self._sent: dict[tuple, collections.deque] = {}
-        self._sent_at: collections.deque = collections.deque()
-        self._lock = threading.Lock()
+        self.to_bus = self.from_bus = self.send_errors = 0
+        self.echo = EchoFilter()
         self._closing = threading.Event()
         self.error: BaseException | None = None
         self.threads = [threading.Thread(target=self._pump, args=(up,), daemon=True,
@@ -46,10 +87,10 @@ class Gateway:
                 msg = src.recv(timeout=0.05)
                 if self._closing.is_set() and (msg is None or not up):
                     return  # up: all the nodes sent is out; down: nobody listens
-                if msg is None or (not up and (msg.is_error_frame or self._echo(msg))):
+                if msg is None or (not up and (msg.is_error_frame or self.echo.is_echo(msg))):
                     continue
                 if up:
-                    self._remember(msg)  # before: the echo may be back before send() returns
+                    self.echo.remember(msg)  # before: the echo may be back before send() returns
                 try:
                     dst.send(msg, timeout=0.1)
                 except can.CanError:
@@ -63,35 +104,6 @@ class Gateway:
             self.error = exc
             self.stop.set()
 
-    @staticmethod
-    def _key(msg: can.Message) -> tuple:
-        return msg.arbitration_id, msg.is_extended_id, bytes(msg.data)
-
-    def _remember(self, msg: can.Message) -> None:
-        now, key = time.monotonic(), self._key(msg)
-        with self._lock:
-            self._sent.setdefault(key, collections.deque()).append(now)
-            self._sent_at.append((now, key))
-            while self._sent_at and now - self._sent_at[0][0] > 1.0:
-                t, old = self._sent_at.popleft()
-                times = self._sent.get(old)
-                if times and times[0] <= t:
-                    times.popleft()  # never echoed: forget it
-                if not times:
-                    self._sent.pop(old, None)
-
-    def _echo(self, msg: can.Message) -> bool:
-        """Is ``msg`` (from the interface) one of our own frames coming back? Not
-        ``is_rx``: SocketCAN clears it on every frame sent from this host."""
-        key = self._key(msg)
-        with self._lock:
-            times = self._sent.get(key)
-            if not times:
-                return False
-            times.popleft()
-        self.echoes += 1
-        return True
-
     def close(self) -> dict:
         """After the nodes stopped: send what they sent last, then let go of the bus."""
         self._closing.set()
@@ -99,7 +111,7 @@ class Gateway:
             t.join(5.0)
         self.virtual.shutdown()
         return {"to_bus": self.to_bus, "from_bus": self.from_bus,
-                "echoes_dropped": self.echoes, "send_errors": self.send_errors,
+                "echoes_dropped": self.echo.dropped, "send_errors": self.send_errors,
                 # what the interface lost before the gateway read it (None: not told)
                 "kernel_drops": getattr(self.real, "kernel_drops", None),
                 "rcvbuf_bytes": getattr(self.real, "rcvbuf_bytes", None)}

@@ -45,6 +45,8 @@ class RunOptions:
     classic: bool = False  # 8-byte classic CAN instead of CAN FD
     bitrate: int | None = None
     data_bitrate: int | None = None
+    # nodes on interfaces of their own ("host=slcan:/dev/ttyACM0"; processes only)
+    node_bus: tuple[str, ...] | None = None
     # how it runs
     timeout: float | None = None  # seconds; None: from the run's length
     spawn: str | None = None  # "fork" | "exec" | "threads"; None: the interface's default
@@ -69,6 +71,8 @@ class RunOptions:
             raise ValueError(f"spawn {self.spawn!r} is not one of {', '.join(SPAWN_MODES)}")
         if self.restart is not None:
             parse_restart(self.restart)
+        if self.node_bus:
+            parse_node_bus(self.node_bus)
 
     @classmethod
     def from_namespace(cls, ns) -> RunOptions:
@@ -88,3 +92,28 @@ def parse_restart(value: str | Iterable[str]) -> frozenset[str]:
                          f"restarted are {', '.join(RESTARTABLE)} (a new plant would be a "
                          f"new experiment)")
     return frozenset(names)
+
+
+def parse_node_bus(items: str | Iterable[str]) -> dict[str, tuple[str, str | None]]:
+    """``node_bus``'s ``NODE=INTERFACE[:CHANNEL]`` items (e.g. ``host=slcan:/dev/ttyACM0``,
+    ``ecu=pcan:PCAN_USBBUS1``, ``recorder=socketcan``) as {node: (interface, channel)};
+    ``ValueError`` for a malformed one, an unknown node, a node named twice, or the
+    virtual bus (which does not cross processes)."""
+    out: dict[str, tuple[str, str | None]] = {}
+    for item in [items] if isinstance(items, str) else items:
+        role, eq, bus = str(item).partition("=")
+        role = "recorder" if role.strip() == "record" else role.strip()
+        interface, _, channel = bus.partition(":")
+        interface, channel = interface.strip(), channel.strip() or None
+        if not eq or not interface:
+            raise ValueError(f"node bus {item!r}: give it as NODE=INTERFACE[:CHANNEL], e.g. "
+                             "host=slcan:/dev/ttyACM0")
+        if role not in ROLES:
+            raise ValueError(f"node bus {item!r}: {role!r} is not a node ({', '.join(ROLES)})")
+        if role in out:
+            raise ValueError(f"node bus {item!r}: {role} is given a bus twice")
+        if interface in ("virtual", "config"):
+            raise ValueError(f"node bus {item!r}: a node on its own bus needs a real "
+                             f"interface ({interface} does not name one)")
+        out[role] = (interface, channel)
+    return out

@@ -11,7 +11,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from ionspark.lab.options import RunOptions
+from ionspark.lab.options import RunOptions, parse_node_bus
 
 # ------------------------------------------------------------------ processes
 #: The subcommand that runs each role alone.
@@ -42,8 +42,17 @@ def default_spawn(interface: str = "socketcan") -> str:
     return "fork" if sys.platform.startswith("linux") and hasattr(os, "fork") else "exec"
 
 
+def node_options(role: str, args: RunOptions) -> RunOptions:
+    """The run's settings as node ``role`` takes them: on its own interface and channel
+    where ``node_bus`` gives it one."""
+    own = parse_node_bus(args.node_bus).get(role) if getattr(args, "node_bus", None) else None
+    return args if own is None else replace(args, interface=own[0], channel=own[1])
+
+
 def node_argv(role: str, args: RunOptions, out_dir: Path) -> list[str]:
-    """The command line that runs ``role`` alone with the run's settings."""
+    """The command line that runs ``role`` alone with the run's settings (on its own bus
+    where ``node_bus`` gives it one)."""
+    args = node_options(role, args)
     argv = [sys.executable, "-m", "ionspark", COMMANDS[role], "--out", str(out_dir)]
     for flag in ("scenario", "interface", "channel", "pace", "cycles", "rpm", "seed",
                  "controller", "gain", "trim_calibration", "cylinders", "firing_order",
@@ -141,7 +150,7 @@ def start_node(role: str, args: RunOptions, out_dir: Path, spawn: str):
     argv = node_argv(role, args, out_dir)
     log = out_dir / f"{role}.stderr"
     if spawn == "fork":
-        return ForkedNode(role, replace(args, out=str(out_dir)), argv, log)
+        return ForkedNode(role, replace(node_options(role, args), out=str(out_dir)), argv, log)
     with open(log, "w") as f:
         return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                 stderr=f)

@@ -16,9 +16,9 @@ from ionspark.lab.buses import bus_config, open_bus
 from ionspark.lab.config import load_run
 from ionspark.lab.errors import LaunchError
 from ionspark.lab.nodes import warm_up_nodes
-from ionspark.lab.options import RESTARTABLE, ROLES, RunOptions
+from ionspark.lab.options import RESTARTABLE, ROLES, RunOptions, parse_node_bus
 from ionspark.lab.progress import Progress, progress_from_file
-from ionspark.lab.spawn import NODE_FILES, default_spawn, start_node
+from ionspark.lab.spawn import NODE_FILES, default_spawn, node_options, start_node
 from ionspark.lab.summary import account_recordings, summarise
 
 
@@ -206,6 +206,13 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     """
     cfg = bus_config(args)
     open_bus(args, cfg).shutdown()  # a bad interface: one line now, not five node logs
+    own = {role: bus_config(node_options(role, args)) for role in parse_node_bus(
+        getattr(args, "node_bus", None) or ())}
+    for role, node_cfg in own.items():
+        try:
+            open_bus(node_options(role, args), node_cfg).shutdown()
+        except LaunchError as exc:
+            raise LaunchError(f"{role}'s bus: {exc}") from None
     spawn = getattr(args, "spawn", None) or default_spawn(cfg["interface"])
     if spawn not in ("fork", "exec"):
         raise LaunchError(f"run_processes: --spawn {spawn} starts no processes")
@@ -308,6 +315,9 @@ def run_processes(args, sc, out_dir: Path, progress: bool, timeout_s: float,
     summary["recording"] = recording
     summary["bus"] = {"interface": cfg["interface"], "channel": cfg.get("channel"),
                       "fd": cfg.get("fd"), "spawn": spawn}
+    if own:
+        summary["bus"]["nodes"] = {r: {"interface": c["interface"], "channel": c.get("channel")}
+                                   for r, c in own.items()}
     summary["supervision"] = {
         "keep_going": policy.keep_going, "restart": sorted(policy.restart),
         "restart_delay_s": policy.restart_delay_s,
