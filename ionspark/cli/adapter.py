@@ -50,7 +50,8 @@ def _do_slcan_pty(args: argparse.Namespace):
                        buffer_frames=args.buffer_frames or BUFFER_FRAMES).start()
         where = f"{pty.path}" + (f" (link {args.link})" if args.link else "")
         print(f"ionspark slcan-pty: adapter on {where}, bridged to "
-              f"{describe_bus(bus_config(opts))}; python-can: --interface slcan --channel {pty.path}"
+              f"{describe_bus(bus_config(opts))}; python-can: --interface slcan "
+              f"--channel {pty.path}"
               + ("" if args.baud is None else f", line {args.baud} baud"), file=sys.stderr,
               flush=True)
         while not stop.wait(0.2) and pty.error is None:

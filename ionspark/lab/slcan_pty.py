@@ -223,9 +223,7 @@ class SlcanPty:
             return OK  # python-can sends an empty line for "no data bit rate"
         if op in "tTrRdDbB":
             return self._transmit(line)
-        if op in ("O", "L"):
-            if self.is_open:
-                return ERROR
+        if op in ("O", "L") and not arg and not self.is_open:
             self.is_open, self.listen_only = True, op == "L"
             return OK
         if op == "C":
