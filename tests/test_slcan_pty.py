@@ -265,3 +265,46 @@ exit $rc
     print(f"host on slcan: {cycles} lockstep cycles, loop {summary['loop_s']:.2f} s "
           f"({summary['cylinder_cycles_per_s']:.0f} cylinder-cycles/s), {adapter['to_host']} "
           f"frames to the host ({adapter['bytes_to_host']} bytes)")
+
+
+def test_fd_bit_rates_reach_the_adapter(wire, monkeypatch):
+    """``--bitrate 500000 --data-bitrate 2000000`` on slcan: python-can sends the data
+    rate (``Y2``) only from a ``can.BitTimingFd``, which ionspark makes (80 % sample
+    points); classic, the nominal rate alone (``S6``)."""
+    from ionspark.lab.buses import FD_SAMPLE_POINTS, bus_config, open_bus
+    from ionspark.lab.options import RunOptions
+
+    adapter, _ = wire
+    monkeypatch.setenv("CAN_CONFIG", '{"sleep_after_open": 0}')
+    opts = RunOptions(interface="slcan", channel=adapter.path, bitrate=500_000,
+                      data_bitrate=2_000_000)
+    timing = bus_config(opts)["timing"]
+    assert (timing.nom_bitrate, timing.data_bitrate) == (500_000, 2_000_000)
+    assert (timing.nom_sample_point, timing.data_sample_point) == FD_SAMPLE_POINTS
+    bus = open_bus(opts)
+    try:
+        deadline = time.monotonic() + 5.0
+        while not adapter.is_open and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert (adapter.bitrate, adapter.data_bitrate) == (500_000, 2_000_000)
+    finally:
+        bus.shutdown()
+    assert "timing" not in bus_config(RunOptions(interface="slcan", channel=adapter.path,
+                                                 bitrate=500_000, classic=True))
+
+
+def test_pcan_fd_gets_a_bit_timing_its_driver_can_initialise():
+    """PCAN-Basic's CAN FD mode needs a clock and segments: python-can's PcanBus ignores
+    ``data_bitrate``. From --bitrate/--data-bitrate ionspark makes a timing at PCAN's
+    80 MHz clock; one given in python-can's configuration is left alone."""
+    from ionspark.lab.buses import bus_config
+    from ionspark.lab.options import RunOptions
+
+    cfg = bus_config(RunOptions(interface="pcan", channel="PCAN_USBBUS1", bitrate=500_000,
+                                data_bitrate=2_000_000))
+    t = cfg["timing"]
+    assert isinstance(t, can.BitTimingFd) and t.f_clock == 80_000_000
+    assert (t.nom_bitrate, t.data_bitrate, t.nom_sample_point, t.data_sample_point) == (
+        500_000, 2_000_000, 80.0, 80.0)
+    assert "timing" not in bus_config(RunOptions(interface="kvaser", channel="0",
+                                                 bitrate=500_000, data_bitrate=2_000_000))

@@ -91,7 +91,40 @@ def bus_config(args: RunOptions) -> dict:
         cfg["bitrate"] = args.bitrate
     if args.data_bitrate:
         cfg["data_bitrate"] = args.data_bitrate
+    fd_timing = fd_bit_timing(cfg)
+    if fd_timing is not None:
+        cfg["timing"] = fd_timing
     return cfg
+
+
+#: Interfaces whose python-can driver takes CAN FD bit rates only as a ``can.BitTimingFd``
+#: (``timing``), and the CAN clock to compute it for: PCAN-Basic's ``InitializeFD``
+#: needs the clock and segments (``bitrate``/``data_bitrate`` alone open nothing), and
+#: slcan sends the data rate (``Y2``/``Y5``) only from a timing.
+FD_TIMING_CLOCKS = {"pcan": 80_000_000, "slcan": 80_000_000}
+#: Sample points, in %, of the timing :func:`fd_bit_timing` makes (nominal, data).
+FD_SAMPLE_POINTS = (80.0, 80.0)
+
+
+def fd_bit_timing(cfg: dict):
+    """The ``can.BitTimingFd`` for a CAN FD bus of ``cfg``'s ``bitrate`` and
+    ``data_bitrate`` on an interface of :data:`FD_TIMING_CLOCKS` (sample points
+    :data:`FD_SAMPLE_POINTS`); None where the interface takes the rates as they are,
+    the bus is classic, a rate is missing, or the configuration has a timing of its own
+    (``timing``, ``f_clock``, ``nom_brp`` ... from python-can's configuration)."""
+    clock = FD_TIMING_CLOCKS.get(cfg["interface"])
+    own = {"timing", "f_clock", "f_clock_mhz", "nom_brp", "nom_tseg1", "data_brp"}
+    if (clock is None or not cfg.get("fd") or not cfg.get("bitrate")
+            or not cfg.get("data_bitrate") or own & set(cfg)):
+        return None
+    try:
+        return can.BitTimingFd.from_sample_point(
+            f_clock=clock, nom_bitrate=int(cfg["bitrate"]), nom_sample_point=FD_SAMPLE_POINTS[0],
+            data_bitrate=int(cfg["data_bitrate"]), data_sample_point=FD_SAMPLE_POINTS[1])
+    except ValueError as exc:
+        raise LaunchError(f"no CAN FD bit timing for {cfg['bitrate']} / {cfg['data_bitrate']} "
+                          f"bit/s at a {clock / 1e6:g} MHz clock ({exc}); give one in "
+                          "python-can's configuration (f_clock, nom_brp, ...)") from None
 
 
 def _socketcan_problem(channel: str, fd: bool) -> str | None:
