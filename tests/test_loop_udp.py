@@ -127,3 +127,17 @@ def test_msgpack_missing_says_which_extra_to_install(monkeypatch):
     assert str(exc.value) == (f"cannot open CAN interface 'udp_multicast' channel '{GROUP}': "
                               "msgpack not installed (msgpack is missing: pip install "
                               "'ionspark[udp]')")
+
+
+def test_datagrams_stay_on_this_host_unless_configured(monkeypatch):
+    """udp_multicast's TTL is 0 by default (delivered here, sent on no network); python-
+    can's configuration (CAN_CONFIG, ~/.canrc) that names a hop limit is obeyed."""
+    from ionspark.lab.buses import bus_config
+    from ionspark.lab.options import RunOptions
+
+    monkeypatch.delenv("CAN_CONFIG", raising=False)
+    monkeypatch.setattr("can.util.load_file_config", lambda *a, **k: {})
+    cfg = bus_config(RunOptions(interface="udp_multicast"))
+    assert cfg == {"interface": "udp_multicast", "channel": GROUP, "fd": True, "hop_limit": 0}
+    monkeypatch.setenv("CAN_CONFIG", '{"hop_limit": 1}')
+    assert "hop_limit" not in bus_config(RunOptions(interface="udp_multicast"))

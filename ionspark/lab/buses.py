@@ -45,6 +45,12 @@ DEFAULT_CHANNEL = "vcan0"
 #: is an IPv6 group, which a host or container without IPv6 multicast cannot join.
 UDP_MULTICAST_GROUP = "239.74.163.2"
 
+#: The multicast TTL (python-can's ``hop_limit``) of ``--interface udp_multicast`` unless
+#: python-can's configuration gives one: 0, datagrams delivered on this host only and sent
+#: on no network (python-can's own default, 1, puts every frame on the LAN). Nodes on
+#: several machines: ``CAN_CONFIG='{"hop_limit": 1}'`` or ``hop_limit = 1`` in ~/.canrc.
+UDP_MULTICAST_TTL = 0
+
 #: The extra that installs what an interface needs (python-can says only that a
 #: module is missing).
 EXTRAS = {"udp_multicast": ("msgpack", "udp"), "slcan": ("serial", "serial"),
@@ -87,6 +93,13 @@ def bus_config(args: RunOptions) -> dict:
         del cfg["channel"]
     if cfg["interface"] != "virtual":
         cfg["fd"] = not args.classic
+    if cfg["interface"] == "udp_multicast" and "hop_limit" not in cfg:
+        try:
+            users = can.util.load_config(config={"interface": "udp_multicast"})
+        except (can.CanError, ValueError):
+            users = {}
+        if "hop_limit" not in users:
+            cfg["hop_limit"] = UDP_MULTICAST_TTL
     if args.bitrate:
         cfg["bitrate"] = args.bitrate
     if args.data_bitrate:
