@@ -97,6 +97,35 @@ def parse_ancillary(ancdata) -> tuple[tuple | None, int | None]:
     return stamp, drops
 
 
+def size_receive_buffer(sock: socket.socket, wanted: int) -> None:
+    """Give ``sock`` a receive buffer of ``wanted`` bytes as the kernel reports it
+    (``SO_RCVBUFFORCE`` where the process may, else ``SO_RCVBUF``, capped at
+    ``net.core.rmem_max``); a buffer already larger is never shrunk."""
+    if sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= wanted:
+        return
+    # The kernel doubles the value it is given (for its bookkeeping) and
+    # reports the doubled figure; queued frames are charged at their truesize
+    # against that doubled figure, so half of it is asked for.
+    half = min(-(-wanted // 2), 2**31 - 1)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, half)
+    except PermissionError:  # no CAP_NET_ADMIN: capped at net.core.rmem_max
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, half)
+
+
+def socket_drops(sock: socket.socket) -> int | None:
+    """What the kernel dropped from ``sock``'s full receive queue so far (any socket
+    type: ``SO_MEMINFO``'s ``sk_drops``); None where the kernel does not say (not
+    Linux, or older than 4.15)."""
+    try:
+        info = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO_SIZE)
+    except OSError:
+        return None
+    if len(info) < _MEMINFO_SIZE:  # older than SK_MEMINFO_DROPS
+        return None
+    return struct.unpack_from("@I", info, 4 * SK_MEMINFO_DROPS)[0]
+
+
 class _Received:
     """One ``recvmsg`` result, given to python-can's ``capture_message`` in place of
     the socket, so that python-can builds the message (IDs, flags, FD, error and
@@ -128,16 +157,7 @@ class SocketcanRxBus(SocketcanBus):
         self.rcvbuf_bytes = self.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
     def _size_receive_buffer(self, wanted: int) -> None:
-        if self.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) >= wanted:
-            return
-        # The kernel doubles the value it is given (for its bookkeeping) and
-        # reports the doubled figure; queued frames are charged at their truesize
-        # against that doubled figure, so half of it is asked for.
-        half = min(-(-wanted // 2), 2**31 - 1)
-        try:
-            self.socket.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, half)
-        except PermissionError:  # no CAP_NET_ADMIN: capped at net.core.rmem_max
-            self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, half)
+        size_receive_buffer(self.socket, wanted)
 
     @property
     def rmem_max_needed(self) -> int | None:
@@ -160,13 +180,8 @@ class SocketcanRxBus(SocketcanBus):
         return self._drops_seen
 
     def _meminfo_drops(self) -> int:
-        try:
-            info = self.socket.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO_SIZE)
-        except OSError:  # a kernel without SO_MEMINFO: what the frames said
-            return self._drops_seen
-        if len(info) < _MEMINFO_SIZE:  # older than SK_MEMINFO_DROPS
-            return self._drops_seen
-        return struct.unpack_from("@I", info, 4 * SK_MEMINFO_DROPS)[0]
+        drops = socket_drops(self.socket)
+        return self._drops_seen if drops is None else drops  # else: what the frames said
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:

@@ -17,6 +17,8 @@ import pytest
 from guest_scenario import guest_scenario
 from netns import run_isolated
 
+import ionspark.lab.buses
+
 ROOT = Path(__file__).resolve().parents[1]
 ROLES = ("recorder", "testcell", "host", "ecu", "plant")
 GROUP = "239.74.163.2"  # python-can's IPv4 group, ionspark's default for udp_multicast
@@ -45,6 +47,13 @@ def assert_loop_closed(rc: int, summary: dict | None, err: str, cycles: int,
     assert sorted(summary["nodes"]) == sorted(ROLES), why
     assert summary["nodes"]["host"]["estimates"] == cycles, why
     assert all(n["send_errors"] == 0 for n in summary["nodes"].values()), why
+    # every node's socket had the receive buffer asked for (root: granted), and the
+    # kernel dropped no datagram from it (SO_MEMINFO, dbc/udp_rx.py)
+    wanted = ionspark.lab.buses.receive_buffer_size()
+    assert summary["kernel_drops"] == 0, why
+    assert all(n["kernel_drops"] == 0 and n["rcvbuf_bytes"] == wanted
+               for n in summary["nodes"].values()), json.dumps(
+        {r: (n["kernel_drops"], n["rcvbuf_bytes"]) for r, n in summary["nodes"].items()})
     rec = summary["recording"]
     assert rec["complete"] and rec["rows_missing"] == 0 and rec["rows_incomplete"] == 0, why
     health = summary["loop_health"]["cylinder_1"]

@@ -244,19 +244,23 @@ def receive_buffer_size() -> int:
 
 
 def _make_bus(cfg: dict) -> can.BusABC:
-    """``can.Bus(**cfg)``; on SocketCAN the same arguments (python-can's
-    configuration merged in as ``can.Bus`` does) open a
-    :class:`dbc.socketcan_rx.SocketcanRxBus`, with its receive buffer sized
-    (:func:`receive_buffer_size`) and the kernel's drops counted."""
-    if cfg["interface"] != "socketcan":
+    """``can.Bus(**cfg)``; on SocketCAN and udp_multicast the same arguments
+    (python-can's configuration merged in as ``can.Bus`` does) open a
+    :class:`dbc.socketcan_rx.SocketcanRxBus` or :class:`dbc.udp_rx.UdpMulticastRxBus`,
+    with its receive buffer sized (:func:`receive_buffer_size`) and the kernel's drops
+    counted."""
+    if cfg["interface"] not in ("socketcan", "udp_multicast"):
         return can.Bus(**cfg)
-    from dbc.socketcan_rx import SocketcanRxBus
+    if cfg["interface"] == "socketcan":
+        from dbc.socketcan_rx import SocketcanRxBus as RxBus
+    else:
+        from dbc.udp_rx import UdpMulticastRxBus as RxBus
 
     kwargs = can.util.load_config(config=cfg)
     del kwargs["interface"]
     channel = kwargs.pop("channel", "")
     kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
-    return SocketcanRxBus(channel, **kwargs)
+    return RxBus(channel, **kwargs)
 
 
 def rcvbuf_warning(bus: can.BusABC) -> str | None:
