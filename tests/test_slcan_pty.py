@@ -308,3 +308,14 @@ def test_pcan_fd_gets_a_bit_timing_its_driver_can_initialise():
         500_000, 2_000_000, 80.0, 80.0)
     assert "timing" not in bus_config(RunOptions(interface="kvaser", channel="0",
                                                  bitrate=500_000, data_bitrate=2_000_000))
+
+
+def test_bit_timing_in_python_cans_configuration_wins(monkeypatch):
+    from ionspark.lab.buses import bus_config
+    from ionspark.lab.options import RunOptions
+
+    monkeypatch.setenv("CAN_CONFIG", json.dumps({
+        "f_clock": 80_000_000, "nom_brp": 1, "nom_tseg1": 119, "nom_tseg2": 40,
+        "nom_sjw": 40, "data_brp": 1, "data_tseg1": 29, "data_tseg2": 10, "data_sjw": 10}))
+    cfg = bus_config(RunOptions(interface="pcan", bitrate=500_000, data_bitrate=2_000_000))
+    assert "timing" not in cfg  # can.Bus makes python-can's own from the configuration

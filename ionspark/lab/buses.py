@@ -130,6 +130,11 @@ def fd_bit_timing(cfg: dict):
     if (clock is None or not cfg.get("fd") or not cfg.get("bitrate")
             or not cfg.get("data_bitrate") or own & set(cfg)):
         return None
+    try:  # segments in python-can's configuration (~/.canrc, CAN_CONFIG) win
+        if own & set(can.util.load_config(config={"interface": cfg["interface"]})):
+            return None
+    except (can.CanError, ValueError, TypeError):
+        pass
     try:
         return can.BitTimingFd.from_sample_point(
             f_clock=clock, nom_bitrate=int(cfg["bitrate"]), nom_sample_point=FD_SAMPLE_POINTS[0],
