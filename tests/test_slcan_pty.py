@@ -319,3 +319,37 @@ def test_bit_timing_in_python_cans_configuration_wins(monkeypatch):
         "nom_sjw": 40, "data_brp": 1, "data_tseg1": 29, "data_tseg2": 10, "data_sjw": 10}))
     cfg = bus_config(RunOptions(interface="pcan", bitrate=500_000, data_bitrate=2_000_000))
     assert "timing" not in cfg  # can.Bus makes python-can's own from the configuration
+
+
+def test_node_bus_gives_one_node_its_own_interface(tmp_path, capsys):
+    import ionspark.cli
+    from ionspark.lab.options import RunOptions, parse_node_bus
+    from ionspark.lab.spawn import node_argv
+
+    parser = ionspark.cli.build_parser()
+    opts = RunOptions.from_namespace(parser.parse_args([
+        "run", "--interface", "udp_multicast", "--classic", "--node-bus",
+        "host=slcan:/dev/ttyACM0@115200", "--node-bus", "record=socketcan"]))
+
+    def bus_of(role):
+        argv = node_argv(role, opts, tmp_path)
+        channel = argv[argv.index("--channel") + 1] if "--channel" in argv else None
+        return argv[argv.index("--interface") + 1], channel, "--classic" in argv
+
+    assert bus_of("host") == ("slcan", "/dev/ttyACM0@115200", True)
+    assert bus_of("recorder") == ("socketcan", None, True)
+    assert bus_of("ecu") == bus_of("plant") == ("udp_multicast", None, True)
+    for bad, said in (("host", "NODE=INTERFACE"), ("pilot=pcan", "not a node"),
+                      ("host=virtual", "real interface"), ("ecu=pcan:", None)):
+        if said is None:
+            assert parse_node_bus(bad) == {"ecu": ("pcan", None)}
+            continue
+        with pytest.raises(ValueError, match=said):
+            parse_node_bus(bad)
+    with pytest.raises(ValueError, match="twice"):
+        parse_node_bus(["host=pcan", "host=kvaser"])
+    # on the virtual bus the nodes are threads: no node can have a bus of its own
+    assert ionspark.cli.main(["run", "--node-bus", "host=slcan:/dev/ttyACM0", "--quiet",
+                              "--no-plots", "--cycles", "2", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "runs as its own process" in err, err
