@@ -8,8 +8,11 @@ hundred datagrams) cannot hold, silently. A lockstep run on classic CAN sends 72
 per cycle as fast as the nodes answer: measured, the recorder then lost a frame in one
 run of two at the default size. :class:`UdpMulticastRxBus` asks for ``receive_buffer_bytes``
 and counts what the kernel still drops (``SO_MEMINFO``, Linux): :attr:`kernel_drops`,
-:attr:`rcvbuf_bytes`, as on SocketCAN. Elsewhere (macOS, Windows) the buffer is asked
-for with ``SO_RCVBUF`` and the drops are not known (None).
+:attr:`rcvbuf_bytes`, as on SocketCAN. A queued datagram costs about what a CAN frame
+does (measured on loopback, Linux 6.x: 832 bytes for a classic frame, 1,280 for a 64-byte
+FD frame, against 768), so the SocketCAN nodes' buffer holds about as long a stall.
+Elsewhere (macOS, Windows) the buffer is asked for with ``SO_RCVBUF`` and the drops are
+not known (None).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ class UdpMulticastRxBus(UdpMulticastBus):
     def __init__(self, channel: str = UdpMulticastBus.DEFAULT_GROUP_IPv6, *args,
                  receive_buffer_bytes: int | None = None, **kwargs) -> None:
         super().__init__(channel, *args, **kwargs)
+        self.channel = channel  # the group, as SocketcanBus.channel names its interface
         self.rcvbuf_wanted = receive_buffer_bytes
         self._sock = getattr(self._multicast, "_socket", None)
         self._drops: int | None = None
