@@ -13,9 +13,10 @@ Measured, each a median over ``--rounds`` (the machine is shared):
   extension python-can 4.6 speaks), and on slcan over a line of ``--slow-baud``;
 * real time, one cylinder at each of ``--rpms`` and four at 1500 rpm, the host on
   slcan (classic): deadline misses and host latency, i.e. whether it keeps up;
-* python-can's slcan receive path alone: frames/s and µs per byte it parses from
-  the pty, against reading the same bytes in 4 kB chunks (its byte-wise
-  ``serial.read(1)`` is the limit).
+* the slcan receive path alone: frames/s and µs per byte that python-can's
+  ``slcanBus`` (byte-wise ``serial.read(1)``) and ionspark's ``dbc.slcan_rx.SlcanRxBus``
+  (what ``--interface slcan`` opens) parse from the pty, against reading the same bytes
+  in 4 kB chunks.
 
     sudo python bench/slcan_loop.py [--rounds 2] [--cycles 200] [--rpms 1500,3000,6000]
 
@@ -94,18 +95,21 @@ def parse_rate(n_frames: int = 20_000) -> dict:
     """python-can's slcan receiving ``n_frames`` 8-byte frames from the emulated adapter
     as fast as it can, against a chunked reader of the same lines."""
     import can
+    from can.interfaces.slcan import slcanBus
 
     import ionspark.lab.buses  # noqa: F401
+    from dbc.slcan_rx import SlcanRxBus
     from ionspark.lab.slcan_pty import SlcanPty
 
     out = {}
-    for reader in ("python-can", "chunked"):
+    for reader in ("python-can", "ionspark", "chunked"):
         side = can.Bus(interface="virtual", channel=f"parse-{reader}")
         peer = can.Bus(interface="virtual", channel=f"parse-{reader}")
         adapter = SlcanPty(side, buffer_frames=n_frames + 10).start()
         line = b"t10080011223344556677\r"
-        if reader == "python-can":
-            bus = can.Bus(interface="slcan", channel=adapter.path, sleep_after_open=0)
+        if reader != "chunked":
+            bus = (slcanBus if reader == "python-can" else SlcanRxBus)(adapter.path,
+                                                                      sleep_after_open=0)
             while not adapter.is_open:
                 time.sleep(0.01)
         else:
@@ -123,7 +127,7 @@ def parse_rate(n_frames: int = 20_000) -> dict:
             peer.send(msg)
         t0 = time.perf_counter()
         got = 0
-        if reader == "python-can":
+        if reader != "chunked":
             while got < n_frames and bus.recv(1.0) is not None:
                 got += 1
             bus.shutdown()
@@ -211,10 +215,11 @@ def main() -> None:
         if "lockstep" in name and name != base:
             figures[name]["ratio_to_" + base.replace(" ", "_")] = (
                 figures[name]["cylinder_cycles_per_s"] / figures[base]["cylinder_cycles_per_s"])
-    figures["python-can slcan receive"] = parse_rate()
-    pr = figures["python-can slcan receive"]
-    pr["ratio_python_can_to_chunked"] = (pr["python-can"]["frames_per_s"]
-                                         / pr["chunked"]["frames_per_s"])
+    figures["slcan receive"] = parse_rate()
+    pr = figures["slcan receive"]
+    for reader in ("python-can", "ionspark"):
+        pr[f"ratio_{reader}_to_chunked"] = (pr[reader]["frames_per_s"]
+                                            / pr["chunked"]["frames_per_s"])
     for name, f in figures.items():
         print(f"{name:>42}  {json.dumps(f, default=float)}")
     print(json.dumps(figures, default=float))

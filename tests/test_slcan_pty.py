@@ -260,7 +260,8 @@ exit $rc
     assert health["closed_loop_effective"] and abs(health["ppp_error_deg"]) < 3.0, why
     adapter = json.loads((tmp_path / "adapter.json").read_text())
     assert adapter["overrun_drops"] == 0 and adapter["bad_commands"] == 0, adapter
-    assert adapter["to_bus"] >= cycles and adapter["to_host"] >= 72 * cycles, adapter
+    # classic: 72 frames a cylinder-cycle, less the host's own 2, reach it through the line
+    assert adapter["to_bus"] >= 2 * cycles and adapter["to_host"] >= 70 * cycles, adapter
     assert adapter["echoes_dropped"] == adapter["to_bus"], adapter  # udp hands them back
     print(f"host on slcan: {cycles} lockstep cycles, loop {summary['loop_s']:.2f} s "
           f"({summary['cylinder_cycles_per_s']:.0f} cylinder-cycles/s), {adapter['to_host']} "
@@ -353,3 +354,42 @@ def test_node_bus_gives_one_node_its_own_interface(tmp_path, capsys):
                               "--no-plots", "--cycles", "2", "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "runs as its own process" in err, err
+
+
+def test_ionsparks_slcan_reader_reads_in_chunks_and_keeps_every_line_in_order(monkeypatch):
+    """``--interface slcan`` opens dbc.slcan_rx.SlcanRxBus: python-can's slcan bus whose
+    reader takes all the port has at once; every frame arrives, in order, with answers
+    (CR, ``z``, BEL) between them skipped as python-can skips them."""
+    from dbc.slcan_rx import SlcanRxBus
+    from ionspark.lab.buses import open_bus
+    from ionspark.lab.options import RunOptions
+
+    channel = f"slcan-{uuid.uuid4().hex[:8]}"
+    side, peer = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    adapter = SlcanPty(side, buffer_frames=5000).start()  # the burst below fits its queue
+    monkeypatch.setenv("CAN_CONFIG", '{"sleep_after_open": 0}')
+    bus = open_bus(RunOptions(interface="slcan", channel=adapter.path, bitrate=500_000))
+    try:
+        assert isinstance(bus, SlcanRxBus)
+        deadline = time.monotonic() + 5.0
+        while not adapter.is_open and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sent = [can.Message(arbitration_id=i % 0x800, is_extended_id=False,
+                            data=i.to_bytes(4, "big")) for i in range(2000)]
+        sent.insert(1000, can.Message(arbitration_id=0x1F, is_extended_id=False, is_fd=True,
+                                      data=bytes(range(64))))
+        for i, m in enumerate(sent):
+            peer.send(m)
+            if i % 500 == 0:
+                bus.send(can.Message(arbitration_id=0x7E0, is_extended_id=False, data=b"x"))
+        got = []
+        while len(got) < len(sent) and (m := bus.recv(2.0)) is not None:
+            got.append(m)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+            (m.arbitration_id, bytes(m.data)) for m in sent]
+        assert adapter.stats()["to_bus"] == 5 and adapter.stats()["overrun_drops"] == 0
+    finally:
+        bus.shutdown()
+        adapter.close()
+        side.shutdown()
+        peer.shutdown()

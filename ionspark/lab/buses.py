@@ -253,18 +253,22 @@ def _make_bus(cfg: dict) -> can.BusABC:
     (python-can's configuration merged in as ``can.Bus`` does) open a
     :class:`dbc.socketcan_rx.SocketcanRxBus` or :class:`dbc.udp_rx.UdpMulticastRxBus`,
     with its receive buffer sized (:func:`receive_buffer_size`) and the kernel's drops
-    counted."""
-    if cfg["interface"] not in ("socketcan", "udp_multicast"):
+    counted; on slcan a :class:`dbc.slcan_rx.SlcanRxBus`, which reads the serial port in
+    chunks instead of a byte at a time."""
+    if cfg["interface"] not in ("socketcan", "udp_multicast", "slcan"):
         return can.Bus(**cfg)
     if cfg["interface"] == "socketcan":
         from dbc.socketcan_rx import SocketcanRxBus as RxBus
-    else:
+    elif cfg["interface"] == "udp_multicast":
         from dbc.udp_rx import UdpMulticastRxBus as RxBus
+    else:
+        from dbc.slcan_rx import SlcanRxBus as RxBus
 
     kwargs = can.util.load_config(config=cfg)
     del kwargs["interface"]
     channel = kwargs.pop("channel", "")
-    kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
+    if RxBus.__name__ != "SlcanRxBus":  # a serial line has no kernel receive queue to size
+        kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
     return RxBus(channel, **kwargs)
 
 
