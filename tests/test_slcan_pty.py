@@ -393,3 +393,16 @@ def test_ionsparks_slcan_reader_reads_in_chunks_and_keeps_every_line_in_order(mo
         adapter.close()
         side.shutdown()
         peer.shutdown()
+
+
+def test_pyserial_missing_says_which_extra_to_install(monkeypatch):
+    from ionspark.lab.buses import open_bus
+    from ionspark.lab.errors import LaunchError
+    from ionspark.lab.options import RunOptions
+
+    monkeypatch.setattr("can.interfaces.slcan.serial", None)
+    with pytest.raises(LaunchError) as exc:
+        open_bus(RunOptions(interface="slcan", channel="/dev/ttyACM0", classic=True))
+    assert str(exc.value) == ("cannot open CAN interface 'slcan' channel '/dev/ttyACM0': The "
+                              "serial module is not installed (pyserial is missing: pip install "
+                              "'ionspark[serial]')")

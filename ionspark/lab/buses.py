@@ -51,11 +51,11 @@ UDP_MULTICAST_GROUP = "239.74.163.2"
 #: several machines: ``CAN_CONFIG='{"hop_limit": 1}'`` or ``hop_limit = 1`` in ~/.canrc.
 UDP_MULTICAST_TTL = 0
 
-#: The extra that installs what an interface needs (python-can says only that a
-#: module is missing).
-EXTRAS = {"udp_multicast": ("msgpack", "udp"), "slcan": ("serial", "serial"),
-          "serial": ("serial", "serial"), "robotell": ("serial", "serial"),
-          "seeedstudio": ("serial", "serial")}
+#: The package an interface needs, as python-can's error names its module, and the extra
+#: that installs it (python-can says only that a module is missing).
+EXTRAS = {"udp_multicast": ("msgpack", "msgpack", "udp"),
+          **{i: ("serial", "pyserial", "serial")
+             for i in ("slcan", "serial", "robotell", "seeedstudio")}}
 
 
 CANFD_MTU = 72
@@ -255,19 +255,21 @@ def _make_bus(cfg: dict) -> can.BusABC:
     with its receive buffer sized (:func:`receive_buffer_size`) and the kernel's drops
     counted; on slcan a :class:`dbc.slcan_rx.SlcanRxBus`, which reads the serial port in
     chunks instead of a byte at a time."""
-    if cfg["interface"] not in ("socketcan", "udp_multicast", "slcan"):
-        return can.Bus(**cfg)
+    sized = True  # a kernel receive queue to size (not a serial line's)
     if cfg["interface"] == "socketcan":
         from dbc.socketcan_rx import SocketcanRxBus as RxBus
     elif cfg["interface"] == "udp_multicast":
         from dbc.udp_rx import UdpMulticastRxBus as RxBus
-    else:
+    elif cfg["interface"] == "slcan":
         from dbc.slcan_rx import SlcanRxBus as RxBus
 
+        sized = False
+    else:
+        return can.Bus(**cfg)
     kwargs = can.util.load_config(config=cfg)
     del kwargs["interface"]
     channel = kwargs.pop("channel", "")
-    if RxBus.__name__ != "SlcanRxBus":  # a serial line has no kernel receive queue to size
+    if sized:
         kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
     return RxBus(channel, **kwargs)
 
@@ -291,9 +293,8 @@ def _missing_module(interface: str, exc: BaseException) -> bool:
     """Did opening ``interface`` fail for lack of the module its extra installs?"""
     if interface not in EXTRAS:
         return False
-    module = EXTRAS[interface][0]
     return (isinstance(exc, can.CanInterfaceNotImplementedError)
-            and (module in str(exc) or "serial" in str(exc)))
+            and EXTRAS[interface][0] in str(exc))
 
 
 def _multicast_problem(group: str | None, cause: OSError) -> str:
@@ -327,8 +328,8 @@ def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
                 hint = (" (this kernel has no SocketCAN: sudo modprobe can-raw, or run under "
                         ".ci/uml-vcan)")
             elif _missing_module(cfg["interface"], exc):
-                module, extra = EXTRAS[cfg["interface"]]
-                hint = f" ({module} is missing: pip install 'ionspark[{extra}]')"
+                _, package, extra = EXTRAS[cfg["interface"]]
+                hint = f" ({package} is missing: pip install 'ionspark[{extra}]')"
             elif cfg["interface"] == "udp_multicast" and isinstance(exc.__cause__, OSError):
                 hint = f" ({_multicast_problem(cfg.get('channel'), exc.__cause__)})"
             elif said.records:
