@@ -119,6 +119,9 @@ class SlcanPty:
 
     def __init__(self, bus: can.BusABC, *, fd: bool = True, baud: int | None = None,
                  buffer_frames: int = BUFFER_FRAMES, link: str | Path | None = None):
+        if not hasattr(os, "openpty"):
+            raise OSError("the emulated slcan adapter needs a pseudo-terminal (Linux, macOS); "
+                          "this system has none")
         import tty
 
         if baud is not None and baud <= 0:
