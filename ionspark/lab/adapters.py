@@ -7,6 +7,8 @@ import errno
 import re
 import socket
 
+from ionspark.canlog import can
+
 #: interface -> (an example --channel, what it needs installed, and the usual
 #: alternative). Adapters with a Linux kernel driver show up as SocketCAN can0.
 ADAPTERS = {
@@ -22,8 +24,35 @@ ADAPTERS = {
     "slcan": ("/dev/ttyACM0 (COM3 on Windows)", "pyserial: pip install 'ionspark[serial]'"),
     "serial": ("/dev/ttyUSB0 (COM3 on Windows)", "pyserial: pip install 'ionspark[serial]'"),
     "udp_multicast": ("239.74.163.2", "msgpack: pip install 'ionspark[udp]'"),
+    # (the extras' packages, as python-can's errors name their modules: EXTRAS)
     "ixxat": ("0", "HMS's IXXAT VCI driver"),
 }
+
+#: The package an interface needs, as python-can's error names its module, and the extra
+#: that installs it (python-can says only that a module is missing).
+EXTRAS = {"udp_multicast": ("msgpack", "msgpack", "udp"),
+          **{i: ("serial", "pyserial", "serial")
+             for i in ("slcan", "serial", "robotell", "seeedstudio")}}
+
+
+def missing_module(interface: str, exc: BaseException) -> bool:
+    """Did opening ``interface`` fail for lack of the module its extra installs?"""
+    if interface not in EXTRAS:
+        return False
+    return (isinstance(exc, can.CanInterfaceNotImplementedError)
+            and EXTRAS[interface][0] in str(exc))
+
+
+def multicast_problem(group: str | None, cause: OSError) -> str:
+    """What the socket error under python-can's "could not create or configure
+    socket" means for a multicast group, and what to do."""
+    text = f"{cause.strerror or cause}"
+    if cause.errno == errno.ENODEV:  # joining the group found no interface to join it on
+        return (f"{text}: no network interface routes multicast group {group}; give one a "
+                f"route (Linux: ip route add 224.0.0.0/4 dev lo keeps it on this machine) "
+                f"or name a group that is routed with --channel")
+    return text
+
 
 #: python-can warnings at an interface's import that say nothing about why it failed
 #: (pcan without the optional uptime package: its timestamps start at boot).
@@ -33,6 +62,17 @@ UNRELATED_WARNINGS = (re.compile(r"uptime library not available"),)
 def related_warnings(messages: list[str]) -> list[str]:
     """python-can's warnings that may explain a failure (not :data:`UNRELATED_WARNINGS`)."""
     return [m for m in messages if not any(p.search(m) for p in UNRELATED_WARNINGS)]
+
+
+#: Interfaces that open nothing without a channel (a serial port, an adapter's number).
+NEEDS_CHANNEL = ("kvaser", "vector", "slcan", "serial", "ixxat")
+
+
+def channel_needed(interface: str, channel: str | None) -> str | None:
+    """The one line for an interface of :data:`NEEDS_CHANNEL` given no channel."""
+    if interface in NEEDS_CHANNEL and not channel:
+        return f"--interface {interface} needs --channel (e.g. {ADAPTERS[interface][0]})"
+    return None
 
 
 def missing_option(interface: str, exc: BaseException) -> str | None:

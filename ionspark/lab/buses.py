@@ -10,8 +10,12 @@ from pathlib import Path
 
 from ionspark.canlog import can  # noqa: E402 - python-can without asammdf (see there)
 from ionspark.lab.adapters import (
+    EXTRAS,
+    channel_needed,
     install_hint,
+    missing_module,
     missing_option,
+    multicast_problem,
     related_warnings,
     socketcan_missing,
 )
@@ -20,6 +24,18 @@ from ionspark.lab.options import RunOptions
 
 # ------------------------------------------------------------------ buses
 DEFAULT_CHANNEL = "vcan0"
+
+#: The multicast group of ``--interface udp_multicast`` when no channel is given:
+#: python-can's IPv4 group (administratively scoped, 239.0.0.0/8). Its own default
+#: is an IPv6 group, which a host or container without IPv6 multicast cannot join.
+UDP_MULTICAST_GROUP = "239.74.163.2"
+
+#: The multicast TTL (python-can's ``hop_limit``) of ``--interface udp_multicast`` unless
+#: python-can's configuration gives one: 0, datagrams delivered on this host only and sent
+#: on no network (python-can's own default, 1, puts every frame on the LAN). Nodes on
+#: several machines: ``CAN_CONFIG='{"hop_limit": 1}'`` or ``hop_limit = 1`` in ~/.canrc.
+UDP_MULTICAST_TTL = 0
+
 
 
 CANFD_MTU = 72
@@ -50,17 +66,63 @@ def bus_config(args: RunOptions) -> dict:
         cfg["interface"] = iface
     # vcan0 by default where the name means something; an adapter picks its own
     # (pcan: PCAN_USBBUS1, ...) when there is no channel at all
-    default = DEFAULT_CHANNEL if cfg["interface"] in ("socketcan", "virtual") else None
+    default = {"socketcan": DEFAULT_CHANNEL, "virtual": DEFAULT_CHANNEL,
+               "udp_multicast": UDP_MULTICAST_GROUP}.get(cfg["interface"])
     cfg["channel"] = args.channel or cfg.get("channel") or default
     if cfg["channel"] is None:
         del cfg["channel"]
     if cfg["interface"] != "virtual":
         cfg["fd"] = not args.classic
+    if cfg["interface"] == "udp_multicast" and "hop_limit" not in cfg:
+        try:
+            users = can.util.load_config(config={"interface": "udp_multicast"})
+        except (can.CanError, ValueError):
+            users = {}
+        if "hop_limit" not in users:
+            cfg["hop_limit"] = UDP_MULTICAST_TTL
     if args.bitrate:
         cfg["bitrate"] = args.bitrate
     if args.data_bitrate:
         cfg["data_bitrate"] = args.data_bitrate
+    fd_timing = fd_bit_timing(cfg)
+    if fd_timing is not None:
+        cfg["timing"] = fd_timing
     return cfg
+
+
+#: Interfaces whose python-can driver takes CAN FD bit rates only as a ``can.BitTimingFd``
+#: (``timing``), and the CAN clock to compute it for: PCAN-Basic's ``InitializeFD``
+#: needs the clock and segments (``bitrate``/``data_bitrate`` alone open nothing), and
+#: slcan sends the data rate (``Y2``/``Y5``) only from a timing.
+FD_TIMING_CLOCKS = {"pcan": 80_000_000, "slcan": 80_000_000}
+#: Sample points, in %, of the timing :func:`fd_bit_timing` makes (nominal, data).
+FD_SAMPLE_POINTS = (80.0, 80.0)
+
+
+def fd_bit_timing(cfg: dict):
+    """The ``can.BitTimingFd`` for a CAN FD bus of ``cfg``'s ``bitrate`` and
+    ``data_bitrate`` on an interface of :data:`FD_TIMING_CLOCKS` (sample points
+    :data:`FD_SAMPLE_POINTS`); None where the interface takes the rates as they are,
+    the bus is classic, a rate is missing, or the configuration has a timing of its own
+    (``timing``, ``f_clock``, ``nom_brp`` ... from python-can's configuration)."""
+    clock = FD_TIMING_CLOCKS.get(cfg["interface"])
+    own = {"timing", "f_clock", "f_clock_mhz", "nom_brp", "nom_tseg1", "data_brp"}
+    if (clock is None or not cfg.get("fd") or not cfg.get("bitrate")
+            or not cfg.get("data_bitrate") or own & set(cfg)):
+        return None
+    try:  # segments in python-can's configuration (~/.canrc, CAN_CONFIG) win
+        if own & set(can.util.load_config(config={"interface": cfg["interface"]})):
+            return None
+    except (can.CanError, ValueError, TypeError):
+        pass
+    try:
+        return can.BitTimingFd.from_sample_point(
+            f_clock=clock, nom_bitrate=int(cfg["bitrate"]), nom_sample_point=FD_SAMPLE_POINTS[0],
+            data_bitrate=int(cfg["data_bitrate"]), data_sample_point=FD_SAMPLE_POINTS[1])
+    except ValueError as exc:
+        raise LaunchError(f"no CAN FD bit timing for {cfg['bitrate']} / {cfg['data_bitrate']} "
+                          f"bit/s at a {clock / 1e6:g} MHz clock ({exc}); give one in "
+                          "python-can's configuration (f_clock, nom_brp, ...)") from None
 
 
 def _socketcan_problem(channel: str, fd: bool) -> str | None:
@@ -167,19 +229,29 @@ def receive_buffer_size() -> int:
 
 
 def _make_bus(cfg: dict) -> can.BusABC:
-    """``can.Bus(**cfg)``; on SocketCAN the same arguments (python-can's
-    configuration merged in as ``can.Bus`` does) open a
-    :class:`dbc.socketcan_rx.SocketcanRxBus`, with its receive buffer sized
-    (:func:`receive_buffer_size`) and the kernel's drops counted."""
-    if cfg["interface"] != "socketcan":
-        return can.Bus(**cfg)
-    from dbc.socketcan_rx import SocketcanRxBus
+    """``can.Bus(**cfg)``; on SocketCAN and udp_multicast the same arguments
+    (python-can's configuration merged in as ``can.Bus`` does) open a
+    :class:`dbc.socketcan_rx.SocketcanRxBus` or :class:`dbc.udp_rx.UdpMulticastRxBus`,
+    with its receive buffer sized (:func:`receive_buffer_size`) and the kernel's drops
+    counted; on slcan a :class:`dbc.slcan_rx.SlcanRxBus`, which reads the serial port in
+    chunks instead of a byte at a time."""
+    sized = True  # a kernel receive queue to size (not a serial line's)
+    if cfg["interface"] == "socketcan":
+        from dbc.socketcan_rx import SocketcanRxBus as RxBus
+    elif cfg["interface"] == "udp_multicast":
+        from dbc.udp_rx import UdpMulticastRxBus as RxBus
+    elif cfg["interface"] == "slcan":
+        from dbc.slcan_rx import SlcanRxBus as RxBus
 
+        sized = False
+    else:
+        return can.Bus(**cfg)
     kwargs = can.util.load_config(config=cfg)
     del kwargs["interface"]
     channel = kwargs.pop("channel", "")
-    kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
-    return SocketcanRxBus(channel, **kwargs)
+    if sized:
+        kwargs.setdefault("receive_buffer_bytes", receive_buffer_size())
+    return RxBus(channel, **kwargs)
 
 
 def rcvbuf_warning(bus: can.BusABC) -> str | None:
@@ -197,7 +269,8 @@ def rcvbuf_warning(bus: can.BusABC) -> str | None:
             f" the limit: sudo sysctl -w net.core.rmem_max={bus.rmem_max_needed}")
 
 
-def _open_error(where: str, interface: str, exc: BaseException, said: list[str]) -> str:
+def _open_error(where: str, interface: str, channel: str | None, exc: BaseException,
+                said: list[str]) -> str:
     """The one line for an interface that did not open: the option it lacks, else
     python-can's reason with its warnings, or what the adapter needs installed."""
     missing = missing_option(interface, exc)
@@ -205,6 +278,11 @@ def _open_error(where: str, interface: str, exc: BaseException, said: list[str])
         return f"{where}: {missing}"
     if interface == "socketcan" and getattr(exc, "errno", None) == errno.EAFNOSUPPORT:
         return f"{where}: {socketcan_missing() or exc}"
+    if missing_module(interface, exc):
+        _, package, extra = EXTRAS[interface]
+        return f"{where}: {exc} ({package} is missing: pip install 'ionspark[{extra}]')"
+    if interface == "udp_multicast" and isinstance(exc.__cause__, OSError):
+        return f"{where}: {exc} ({multicast_problem(channel, exc.__cause__)})"
     notes = [f"python-can: {'; '.join(said)}"] if said else []
     # a driver or module that is not there (pcan says so with an OSError, kvaser with
     # a warning and then a NameError)
@@ -223,6 +301,9 @@ def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
     cfg = dict(cfg or bus_config(args))
     where = f"cannot open CAN interface {cfg['interface']!r}" + (
         f" channel {cfg['channel']!r}" if "channel" in cfg else "")
+    problem = channel_needed(cfg["interface"], cfg.get("channel"))
+    if problem:
+        raise LaunchError(f"{where}: {problem}")
     if cfg["interface"] == "socketcan":
         # a kernel without CAN at all first: its missing vcan0 is not the problem
         problem = socketcan_missing() or _socketcan_problem(cfg["channel"], cfg.get("fd", False))
@@ -233,7 +314,8 @@ def open_bus(args: RunOptions, cfg: dict | None = None) -> can.BusABC:
             bus = _make_bus(cfg)
         except Exception as exc:  # noqa: BLE001 - drivers fail in any way (kvaser without
             # canlib: a NameError); each is one line saying so, never a traceback
-            error = _open_error(where, cfg["interface"], exc, related_warnings(said.messages()))
+            error = _open_error(where, cfg["interface"], cfg.get("channel"), exc,
+                                related_warnings(said.messages()))
         else:
             error = None
     if error is not None:
