@@ -124,6 +124,11 @@ def test_the_progress_rate_counts_from_the_first_cycle(monkeypatch, capsys):
     bar.update(210, force=True)
     line = capsys.readouterr().err.splitlines()[-1]
     assert "100/s" in line and "eta   7.9 s" in line, line
+    fast = progress.Progress(60, True, log_period_s=1.0)  # done before a second reading
+    clock[0] += 1.0
+    fast.update(60, force=True)
+    line = capsys.readouterr().err.splitlines()[-1]
+    assert "60/s" in line and "done" in line, line
 
 
 # ----------------------------------------------------------------- errors

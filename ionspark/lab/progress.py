@@ -44,8 +44,12 @@ class Progress:
         rate = 0.0
         if self._first is not None and now > self._first[0]:
             rate = (done - self._first[1]) / (now - self._first[0])
-        eta = (f"eta {(self.total - done) / rate:5.1f} s" if rate > 0
-               else "first cycle" if done else "starting")
+        if done >= self.total:  # all in before a second reading: the whole run's rate
+            rate = rate or done / max(now - self.t0, 1e-9)
+            eta = "done"
+        else:
+            eta = (f"eta {(self.total - done) / rate:5.1f} s" if rate > 0
+                   else "first cycle" if done else "starting")
         line = f"  {done}/{self.total} cylinder-cycles  {rate:7.0f}/s  {eta} "
         if usable is not None and usable[1]:
             line += f" loop on: {100 * usable[0] / usable[1]:3.0f} % usable "
