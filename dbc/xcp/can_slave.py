@@ -9,6 +9,7 @@ docs/xcp.md (:data:`XCP_CAN_IDS`).
 from __future__ import annotations
 
 import can
+from can.util import dlc2len, len2dlc
 
 from dbc.xcp.slave import XcpSlave
 
@@ -16,8 +17,6 @@ from dbc.xcp.slave import XcpSlave
 #: below the OBD diagnostic range, above every message of the contract (the
 #: heartbeats, 0x701-0x705, keep the higher priority).
 XCP_CAN_IDS = {"ecu": (0x740, 0x741), "host": (0x742, 0x743)}
-#: The data lengths a CAN FD frame can have.
-FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 
 def xcp_packet_limits(fd: bool) -> tuple[int, int]:
@@ -44,7 +43,7 @@ class XcpCanSlave:
 
     def _frame(self, packet: bytes) -> can.Message:
         if self.fd:
-            size = next(n for n in FD_LENGTHS if n >= len(packet))
+            size = dlc2len(len2dlc(len(packet)))  # the next length an FD frame can have
             packet = packet + bytes(size - len(packet))
         return can.Message(arbitration_id=self.res_id, is_extended_id=False, data=packet,
                            is_fd=self.fd, bitrate_switch=self.fd)
