@@ -402,10 +402,12 @@ class _DaqFrames:
         pass
 
 
-@pytest.fixture
-def pyxcp_master():
+@pytest.fixture(params=[False, True], ids=["classic", "fd"])
+def pyxcp_master(request):
     """A pyxcp Master on a private virtual channel, with the demo slave (CAN adapter
-    on the ECU's IDs) served by a NodeRunner thread on the same channel."""
+    on the ECU's IDs, classic or FD) served by a NodeRunner thread on the same
+    channel."""
+    fd = request.param
     pytest.importorskip("pyxcp")
     import logging
 
@@ -414,14 +416,15 @@ def pyxcp_master():
 
     channel = f"xcp-test-{id(object())}"
     cmd_id, res_id = XCP_CAN_IDS["ecu"]
-    slave, demo = _slave()
-    node = _DemoNode(XcpCanSlave(slave, cmd_id, res_id), demo)
+    slave, demo = _slave(fd=fd)
+    node = _DemoNode(XcpCanSlave(slave, cmd_id, res_id, fd=fd), demo)
     bus = can.Bus(interface="virtual", channel=channel)
     runner = NodeRunner(node, bus, idle_s=0.001)
     thread = start_thread(runner)
     app = create_application_from_config({"Transport": {"CAN": {
         "interface": "virtual", "channel": channel,
-        "can_id_master": cmd_id, "can_id_slave": res_id}}}, log_level=logging.WARNING)
+        "can_id_master": cmd_id, "can_id_slave": res_id, "fd": fd}}},
+        log_level=logging.ERROR)  # not: 'virtual' has no support for 'bitrate', 'fd'
     app.transport.layer = "CAN"
     app.general.seed_n_key_function = pyxcp_seed_n_key
     app.general.disable_error_handling = True  # an ERR packet raises, no retry
@@ -447,8 +450,9 @@ def test_pyxcp_master_against_the_slave(pyxcp_master):
     from pyxcp.types import XcpResponseError
 
     x, node, demo, policy = pyxcp_master
+    slave = node.adapter.slave
     x.connect()
-    assert x.slaveProperties.maxCto == 8 and x.slaveProperties.byteOrder == "INTEL"
+    assert x.slaveProperties.maxCto == slave.max_cto and x.slaveProperties.byteOrder == "INTEL"
     assert x.identifier(1) == "ionspark_demo"
     assert x.getCurrentProtectionStatus()["calpag"]
     # a write without unlock is refused, and nothing changes
@@ -495,5 +499,5 @@ def test_pyxcp_master_against_the_slave(pyxcp_master):
     for k, dto in enumerate(policy.frames[:events], start=start + 1):
         assert dto == bytes([0]) + struct.pack("<IB", k, k % 256)
     x.disconnect()
-    print(f"\npyxcp over the virtual bus: SHORT_UPLOAD round trip {round_trip_ms:.2f} ms, "
-          f"{dtos_per_s:.0f} DTOs/s")
+    print(f"\npyxcp over the virtual bus, MAX_DLC {slave.max_dto}: SHORT_UPLOAD round trip "
+          f"{round_trip_ms:.2f} ms, {dtos_per_s:.0f} DTOs/s")
