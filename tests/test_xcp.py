@@ -281,6 +281,17 @@ def test_memory_map_refuses_a_bad_declaration():
         XcpMemoryMap([XcpVariable("a", 0, "DOUBLE", "-", 0, 1, "measurement", get)])
 
 
+def test_a_measurement_out_of_its_type_saturates():
+    def read(dtype, value):
+        v = XcpVariable("m", 0, dtype, "-", 0, 1, "measurement", lambda: value)
+        return XcpMemoryMap([v]).read(0, v.size)
+    assert read("UBYTE", 300) == b"\xff" and read("UBYTE", -3) == b"\x00"
+    assert read("SWORD", -40000) == struct.pack("<h", -32768)
+    assert read("UWORD", math.nan) == b"\x00\x00" and read("ULONG", 7.6) == bytes([8, 0, 0, 0])
+    assert struct.unpack("<f", read("FLOAT32_IEEE", 1e300))[0] == math.inf
+    assert math.isnan(struct.unpack("<f", read("FLOAT32_IEEE", math.nan))[0])
+
+
 def test_can_adapter_classic_and_fd():
     slave, _ = _slave(fd=True)
     fd = XcpCanSlave(slave, 0x740, 0x741, fd=True)

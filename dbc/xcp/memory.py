@@ -19,6 +19,7 @@ from dbc.xcp.protocol import XcpErr
 #: ASAP2 data types and their little-endian struct codes.
 XCP_TYPES = {"UBYTE": "<B", "UWORD": "<H", "SWORD": "<h", "ULONG": "<I",
              "FLOAT32_IEEE": "<f"}
+_FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 
 
 class XcpMemoryError(Exception):
@@ -50,10 +51,19 @@ class XcpVariable:
         return struct.calcsize(XCP_TYPES[self.dtype])
 
     def encode(self) -> bytes:
-        value = self.getter()
-        if self.dtype != "FLOAT32_IEEE":
-            value = int(round(value))
-        return struct.pack(XCP_TYPES[self.dtype], value)
+        """The getter's value in the variable's type: an integer type saturates (NaN
+        reads 0), a float beyond float32 reads as infinity; a measurement the node
+        cannot represent never stops a DAQ list."""
+        value = float(self.getter())
+        if self.dtype == "FLOAT32_IEEE":
+            if math.isfinite(value) and abs(value) > _FLOAT32_MAX:
+                value = math.copysign(math.inf, value)
+            return struct.pack("<f", value)
+        bits = 8 * self.size
+        lo, hi = ((-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if self.dtype == "SWORD"
+                  else (0, (1 << bits) - 1))
+        number = 0 if math.isnan(value) else int(round(min(max(value, lo), hi)))
+        return struct.pack(XCP_TYPES[self.dtype], number)
 
     def decode(self, raw: bytes) -> float:
         return struct.unpack(XCP_TYPES[self.dtype], raw)[0]
