@@ -2,6 +2,7 @@
 slave alone, command by command; the A2L read by a third-party parser (pya2ldb); and
 pyxcp, a real XCP master, against the slave served on python-can's virtual bus."""
 
+import contextlib
 import math
 import queue
 import re
@@ -18,7 +19,7 @@ from dbc.xcp.can_slave import XCP_CAN_IDS, XcpCanSlave, xcp_packet_limits
 from dbc.xcp.memory import XcpMemoryMap, XcpVariable
 from dbc.xcp.protocol import XcpCmd, XcpErr, XcpResource
 from dbc.xcp.seedkey import BENCH_SECRET, pyxcp_seed_n_key, xcp_key
-from dbc.xcp.slave import ID_ADDRESS, XcpSlave, engine_event_channels
+from dbc.xcp.slave import ID_ADDRESS, TIME_EVENT_MS, XcpSlave, engine_event_channels
 
 GAIN, PPP_REF, TICK, ANGLE, FLAGS = 0x1000, 0x1004, 0x2000, 0x2004, 0x2008
 TIME_EVENT = 4  # engine_event_channels(4): combustion of cylinders 1..4, then 10 ms
@@ -101,6 +102,9 @@ def test_status_comm_mode_daq_processor_synch_and_unknown():
     res = slave.on_command(bytes([XcpCmd.GET_DAQ_PROCESSOR_INFO]))
     assert res[0] == 0xFF and res[1] & 0x01  # dynamic DAQ
     assert struct.unpack_from("<HHBB", res, 2) == (16, 5, 0, 0)  # 5 events, absolute PIDs
+    # byte granularity, 7-byte entries, no STIM, no timestamps
+    assert slave.on_command(bytes([XcpCmd.GET_DAQ_RESOLUTION_INFO])) == bytes(
+        [0xFF, 1, 7, 1, 0, 0, 0, 0])
     assert slave.on_command(bytes([XcpCmd.SYNCH])) == _err(XcpErr.ERR_CMD_SYNCH)
     assert slave.on_command(bytes([0xC0])) == _err(XcpErr.ERR_CMD_UNKNOWN)
     assert slave.on_command(bytes([XcpCmd.SET_MTA, 0])) == _err(XcpErr.ERR_CMD_SYNTAX)
@@ -362,14 +366,16 @@ def test_a2l_parses_with_pya2ldb_and_matches_the_map(tmp_path):
 
 class _DemoNode:
     """The demo slave as a node the project's runner drives: its frames answered by
-    the CAN adapter, its events triggered on request (each one a new tick)."""
+    the CAN adapter, its events triggered on request, or its 10 ms time event by its
+    own timer (each event a new tick)."""
 
     name = "xcp-demo"
     finished = False
 
-    def __init__(self, adapter, demo):
+    def __init__(self, adapter, demo, periodic=False):
         self.adapter, self.demo = adapter, demo
         self.requests = queue.SimpleQueue()  # (event channel, how many)
+        self.due = time.monotonic() if periodic else None
 
     def start(self, now):
         return []
@@ -378,9 +384,13 @@ class _DemoNode:
         return self.adapter.on_frame(msg, now)
 
     def next_timer(self):
-        return None if self.requests.empty() else 0.0
+        return self.due if self.requests.empty() else 0.0
 
     def on_timer(self, now):
+        if self.requests.empty():
+            self.due += TIME_EVENT_MS / 1e3
+            self.demo.tick += 1
+            return self.adapter.on_event(TIME_EVENT, now)
         channel, count = self.requests.get()
         out = []
         for _ in range(count):
@@ -413,22 +423,21 @@ class _DaqFrames:
         pass
 
 
-@pytest.fixture(params=[False, True], ids=["classic", "fd"])
-def pyxcp_master(request):
+@contextlib.contextmanager
+def _pyxcp_session(fd, policy, periodic=False):
     """A pyxcp Master on a private virtual channel, with the demo slave (CAN adapter
     on the ECU's IDs, classic or FD) served by a NodeRunner thread on the same
     channel."""
-    fd = request.param
     pytest.importorskip("pyxcp")
     import logging
 
     from pyxcp.config import create_application_from_config
     from pyxcp.master import Master
 
-    channel = f"xcp-test-{id(object())}"
+    channel = f"xcp-test-{id(policy)}"
     cmd_id, res_id = XCP_CAN_IDS["ecu"]
     slave, demo = _slave(fd=fd)
-    node = _DemoNode(XcpCanSlave(slave, cmd_id, res_id, fd=fd), demo)
+    node = _DemoNode(XcpCanSlave(slave, cmd_id, res_id, fd=fd), demo, periodic)
     bus = can.Bus(interface="virtual", channel=channel)
     runner = NodeRunner(node, bus, idle_s=0.001)
     thread = start_thread(runner)
@@ -439,15 +448,21 @@ def pyxcp_master(request):
     app.transport.layer = "CAN"
     app.general.seed_n_key_function = pyxcp_seed_n_key
     app.general.disable_error_handling = True  # an ERR packet raises, no retry
-    policy = _DaqFrames()
     try:
         with Master("can", config=app, policy=policy) as master:  # opens the transport
-            yield master, node, demo, policy
+            yield master, node, demo
     finally:
         runner.stop.set()
         thread.join(timeout=5)
         bus.shutdown()
         assert runner.error is None
+
+
+@pytest.fixture(params=[False, True], ids=["classic", "fd"])
+def pyxcp_master(request):
+    policy = _DaqFrames()
+    with _pyxcp_session(request.param, policy) as (master, node, demo):
+        yield master, node, demo, policy
 
 
 def _xcp_code(raised) -> XcpErr:
@@ -512,3 +527,46 @@ def test_pyxcp_master_against_the_slave(pyxcp_master):
     x.disconnect()
     print(f"\npyxcp over the virtual bus, MAX_DLC {slave.max_dto}: SHORT_UPLOAD round trip "
           f"{round_trip_ms:.2f} ms, {dtos_per_s:.0f} DTOs/s")
+
+
+def test_pyxcp_daq_processor_on_the_10ms_event():
+    """pyxcp's own DAQ layer (DaqList, DaqOnlinePolicy: what a `daq ... --csv` master
+    would use) sets up its list from GET_DAQ_PROCESSOR_INFO / GET_DAQ_RESOLUTION_INFO
+    and decodes the DTOs of the node's own 10 ms timer."""
+    pytest.importorskip("pyxcp")
+    from pyxcp.daq_stim import DaqList, DaqOnlinePolicy
+
+    class Rows(DaqOnlinePolicy):
+        def initialize(self):
+            self.rows = []
+
+        def on_daq_list(self, daq_list, timestamp0, timestamp1, payload):
+            self.rows.append(dict(zip([h[0] for h in self.daq_lists[0].headers], payload,
+                                      strict=True)))
+
+        def finalize(self):
+            pass
+
+    lists = [DaqList(name="demo", event_num=TIME_EVENT, stim=False, enable_timestamps=False,
+                     measurements=[("tick", TICK, 0, "U32"), ("angle", ANGLE, 0, "F32")],
+                     priority=0, prescaler=1)]
+    import logging
+
+    policy = Rows(lists, logger=logging.getLogger("test_xcp"))  # else pyxcp's application
+    # logger: a singleton that parses sys.argv (pytest's). Given a logger, pyxcp 0.29.20's
+    # DaqProcessor.__init__ never sets pid_off, which setup() reads:
+    policy.pid_off = False
+    with _pyxcp_session(False, policy, periodic=True) as (x, _, _):
+        x.connect()
+        policy.setup()
+        policy.start()
+        deadline = time.monotonic() + 30
+        while len(getattr(policy, "rows", [])) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        policy.stop()
+        x.disconnect()
+    rows = policy.rows
+    assert len(rows) >= 20
+    ticks = [r["tick"] for r in rows]
+    assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # none lost
+    assert all(r["angle"] == r["tick"] * 0.5 for r in rows)

@@ -44,6 +44,7 @@ class XcpCmd(IntEnum):
     START_STOP_DAQ_LIST = 0xDE
     START_STOP_SYNCH = 0xDD
     GET_DAQ_PROCESSOR_INFO = 0xDA
+    GET_DAQ_RESOLUTION_INFO = 0xD9
     FREE_DAQ = 0xD6
     ALLOC_DAQ = 0xD5
     ALLOC_ODT = 0xD4
@@ -127,3 +128,10 @@ def daq_processor_info_response(max_daq: int, max_event: int) -> bytes:
     (WORD), MAX_EVENT_CHANNEL (WORD), MIN_DAQ (0: no predefined lists), DAQ_KEY_BYTE."""
     return positive(struct.pack("<BHHBB", DAQ_PROPERTIES_DYNAMIC_PRESCALER, max_daq,
                                 max_event, 0, DAQ_KEY_ABSOLUTE_PID))
+
+
+def daq_resolution_info_response(max_entry: int) -> bytes:
+    """GET_DAQ_RESOLUTION_INFO's positive response (§1.6.4.7): ODT entries of byte
+    granularity up to ``max_entry`` bytes for DAQ, none for STIM, TIMESTAMP_MODE 0 (no
+    timestamps), TIMESTAMP_TICKS 0."""
+    return positive(struct.pack("<BBBBBH", 1, max_entry, 1, 0, 0, 0))

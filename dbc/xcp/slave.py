@@ -7,9 +7,9 @@ GET_COMM_MODE_INFO, GET_ID (the A2L name, uploaded from :data:`ID_ADDRESS`), GET
 UNLOCK (CAL/PAG only, :mod:`dbc.xcp.seedkey`); calibration (§1.6.2): SET_MTA, UPLOAD,
 SHORT_UPLOAD, DOWNLOAD; dynamic DAQ (§1.6.4): FREE_DAQ, ALLOC_DAQ, ALLOC_ODT,
 ALLOC_ODT_ENTRY, SET_DAQ_PTR, WRITE_DAQ, SET_DAQ_LIST_MODE, START_STOP_DAQ_LIST,
-START_STOP_SYNCH, GET_DAQ_PROCESSOR_INFO. Not supported: block modes, page switching,
-programming, STIM, DAQ timestamps and PID_OFF (SET_DAQ_LIST_MODE refuses them with
-ERR_MODE_NOT_VALID), bit-wise ODT entries.
+START_STOP_SYNCH, GET_DAQ_PROCESSOR_INFO, GET_DAQ_RESOLUTION_INFO. Not supported: block
+modes, page switching, programming, STIM, DAQ timestamps and PID_OFF (SET_DAQ_LIST_MODE
+refuses them with ERR_MODE_NOT_VALID), bit-wise ODT entries.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from dbc.xcp.protocol import (
     comm_mode_info_response,
     connect_response,
     daq_processor_info_response,
+    daq_resolution_info_response,
     error,
     positive,
     status_response,
@@ -109,6 +110,8 @@ class XcpSlave:
             XcpCmd.START_STOP_SYNCH: self._start_stop_synch,
             XcpCmd.GET_DAQ_PROCESSOR_INFO: lambda d: daq_processor_info_response(
                 MAX_DAQ_LISTS, len(self.events)),
+            XcpCmd.GET_DAQ_RESOLUTION_INFO: lambda d: daq_resolution_info_response(
+                self.max_dto - 1),
         }
 
     def _reset(self) -> None:
