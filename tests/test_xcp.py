@@ -570,3 +570,34 @@ def test_pyxcp_daq_processor_on_the_10ms_event():
     ticks = [r["tick"] for r in rows]
     assert ticks == list(range(ticks[0], ticks[0] + len(ticks)))  # none lost
     assert all(r["angle"] == r["tick"] * 0.5 for r in rows)
+
+
+def test_a2l_if_data_parses_with_an_xcp_aml(tmp_path):
+    """The IF_DATA XCP block read by pya2ldb's IF_DATA parser with the XCP AML its
+    examples ship (Vector's, XCP 1.1: it has no CAN_FD block, so the classic variant)."""
+    pya2l = pytest.importorskip("pya2l")
+    from pathlib import Path
+
+    from pya2l import model
+
+    from ionspark.xcp.a2l import a2l_text
+
+    aml = Path(pya2l.__file__).parent / "examples" / "vector.aml"
+    if not aml.exists():
+        pytest.skip("this pya2ldb has no examples/vector.aml")
+    slave, _ = _slave()
+    text = a2l_text(slave, *XCP_CAN_IDS["host"])
+    at = text.index("    /begin MOD_COMMON")  # the A2ML goes first in the MODULE
+    path = tmp_path / "with_aml.a2l"
+    path.write_text(text[:at] + aml.read_text(encoding="latin-1") + "\n" + text[at:],
+                    encoding="latin-1")
+    db = pya2l.import_a2l(str(path), in_memory=True, progress_bar=False, loglevel="ERROR")
+    (parsed,) = db.parse_ifdata(db.query(model.Module).one().if_data)
+    protocol, daq = parsed["XCP"][0]["PROTOCOL_LAYER"], parsed["XCP"][0]["DAQ"]
+    assert protocol[8:12] == [8, 8, "BYTE_ORDER_MSB_LAST", "ADDRESS_GRANULARITY_BYTE"]
+    assert daq[:3] == ["DYNAMIC", 16, 5]
+    assert [e[:3] for e in daq[-1]["EVENT"]] == [
+        [e.name, e.short_name, k] for k, e in enumerate(slave.events)]
+    assert [e[5] for e in daq[-1]["EVENT"]] == [0, 0, 0, 0, 10]  # the 10 ms time event
+    can_ids = parsed["XCP"][1]["XCP_ON_CAN"][0][1]
+    assert (can_ids["CAN_ID_MASTER"], can_ids["CAN_ID_SLAVE"]) == XCP_CAN_IDS["host"]

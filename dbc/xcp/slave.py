@@ -48,10 +48,11 @@ TIME_EVENT_MS = 10
 
 @dataclass(frozen=True)
 class XcpEventChannel:
-    """A DAQ event channel: its A2L name, its period in ms (0: not periodic, e.g. one
-    per combustion) and what triggers it."""
+    """A DAQ event channel: its A2L name and short name (at most 8 characters), its
+    period in ms (0: not periodic, e.g. one per combustion) and what triggers it."""
 
     name: str
+    short_name: str
     cycle_ms: int
     description: str
 
@@ -59,9 +60,10 @@ class XcpEventChannel:
 def engine_event_channels(cylinders: int) -> list[XcpEventChannel]:
     """The event channels of an engine node: channel k-1 fires at each combustion of
     cylinder k (k = 1..cylinders), the last one every :data:`TIME_EVENT_MS` ms."""
-    return [XcpEventChannel(f"combustion_cyl{k}", 0, f"each combustion of cylinder {k}")
+    return [XcpEventChannel(f"combustion_cyl{k}", f"cyl{k}", 0,
+                            f"each combustion of cylinder {k}")
             for k in range(1, cylinders + 1)] + [
-        XcpEventChannel(f"time_{TIME_EVENT_MS}ms", TIME_EVENT_MS,
+        XcpEventChannel(f"time_{TIME_EVENT_MS}ms", f"t{TIME_EVENT_MS}ms", TIME_EVENT_MS,
                         f"every {TIME_EVENT_MS} ms")]
 
 

@@ -53,7 +53,7 @@ def _variable(v: XcpVariable) -> str:
 def _if_data(slave: XcpSlave, cmd_id: int, res_id: int, fd: bool, bitrate: int,
              data_bitrate: int) -> str:
     events = "".join(
-        f"        /begin EVENT {_q(e.name)} {_q(e.name[:8])} {k} DAQ {MAX_DAQ_LISTS} "
+        f"        /begin EVENT {_q(e.name)} {_q(e.short_name[:8])} {k} DAQ {MAX_DAQ_LISTS} "
         f"{e.cycle_ms} {_TIME_UNIT_1MS} 0 /end EVENT\n"
         for k, e in enumerate(slave.events))
     can_fd = (f"        /begin CAN_FD\n          MAX_DLC 64\n"
