@@ -16,10 +16,11 @@ import pytest
 from dbc.contract import load_contract
 from dbc.runtime import NodeRunner, start_thread
 from dbc.xcp.can_slave import XCP_CAN_IDS, XcpCanSlave, xcp_packet_limits
+from dbc.xcp.daq import TIME_EVENT_MS, engine_event_channels
 from dbc.xcp.memory import XcpMemoryMap, XcpVariable
 from dbc.xcp.protocol import XcpCmd, XcpErr, XcpResource
 from dbc.xcp.seedkey import BENCH_SECRET, pyxcp_seed_n_key, xcp_key
-from dbc.xcp.slave import ID_ADDRESS, TIME_EVENT_MS, XcpSlave, engine_event_channels
+from dbc.xcp.slave import ID_ADDRESS, XcpSlave
 
 GAIN, PPP_REF, TICK, ANGLE, FLAGS = 0x1000, 0x1004, 0x2000, 0x2004, 0x2008
 TIME_EVENT = 4  # engine_event_channels(4): combustion of cylinders 1..4, then 10 ms

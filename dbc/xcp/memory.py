@@ -14,20 +14,12 @@ import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from dbc.xcp.protocol import XcpErr
+from dbc.xcp.protocol import XcpErr, XcpRefused
 
 #: ASAP2 data types and their little-endian struct codes.
 XCP_TYPES = {"UBYTE": "<B", "UWORD": "<H", "SWORD": "<h", "ULONG": "<I",
              "FLOAT32_IEEE": "<f"}
 _FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
-
-
-class XcpMemoryError(Exception):
-    """An access the map refuses, with the XCP error code the slave answers it with."""
-
-    def __init__(self, code: XcpErr, why: str):
-        super().__init__(why)
-        self.code = code
 
 
 @dataclass(frozen=True)
@@ -103,7 +95,7 @@ class XcpMemoryMap:
             out[lo - address:hi - address] = raw[lo - v.address:hi - v.address]
             covered += hi - lo
         if covered != length:
-            raise XcpMemoryError(XcpErr.ERR_ACCESS_DENIED,
+            raise XcpRefused(XcpErr.ERR_ACCESS_DENIED,
                                  f"{length} bytes at 0x{address:08X} are not all mapped")
         return bytes(out)
 
@@ -115,16 +107,16 @@ class XcpMemoryMap:
         hit = self._covering(address, len(data))
         ends = [address] + [v.address + v.size for v in hit]
         if not hit or [v.address for v in hit] != ends[:-1] or ends[-1] != address + len(data):
-            raise XcpMemoryError(XcpErr.ERR_ACCESS_DENIED,
+            raise XcpRefused(XcpErr.ERR_ACCESS_DENIED,
                                  f"{len(data)} bytes at 0x{address:08X} are not whole variables")
         values = []
         for v in hit:
             if v.kind != "calibration":
-                raise XcpMemoryError(XcpErr.ERR_WRITE_PROTECTED, f"{v.name} is a measurement")
+                raise XcpRefused(XcpErr.ERR_WRITE_PROTECTED, f"{v.name} is a measurement")
             off = v.address - address
             value = v.decode(data[off:off + v.size])
             if not (math.isfinite(value) and v.minimum <= value <= v.maximum):
-                raise XcpMemoryError(XcpErr.ERR_OUT_OF_RANGE,
+                raise XcpRefused(XcpErr.ERR_OUT_OF_RANGE,
                                      f"{v.name} = {value} outside [{v.minimum}, {v.maximum}]")
             values.append((v, value))
         for v, value in values:

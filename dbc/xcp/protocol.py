@@ -92,6 +92,14 @@ DAQ_KEY_ABSOLUTE_PID = 0x00
 NO_BIT_OFFSET = 0xFF
 
 
+class XcpRefused(Exception):
+    """A command the slave refuses, with the error code its ERR packet carries."""
+
+    def __init__(self, code: XcpErr, why: str = ""):
+        super().__init__(why or code.name)
+        self.code = code
+
+
 def positive(payload: bytes = b"") -> bytes:
     """A positive response: PID 0xFF then the command's response parameters."""
     return bytes([PID_RES]) + payload

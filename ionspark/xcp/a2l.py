@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import re
 
+from dbc.xcp.daq import MAX_DAQ_LISTS
 from dbc.xcp.memory import XcpVariable
-from dbc.xcp.slave import MAX_DAQ_LISTS, XcpSlave
+from dbc.xcp.slave import XcpSlave
 
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_.]*$")
 _PROJECT = "ionspark: ECU emulator over CAN (ion-sense spark advance)"
