@@ -111,8 +111,10 @@ class LogFile:
         # Each frame goes in on the run's channel, not the bus object's: candump text
         # would name the in-process bus, and the numbered formats would take the
         # digits of its name for a channel number (MF4: "out of bounds for uint8").
-        # None: the writer's own (the text log's interface name).
-        self._frame_channel = None if self.suffix == ".log" else channel_number(channel)
+        # A frame already on it is written as it is: on SocketCAN every frame of
+        # can.log (a copy per frame costs the recorder ~100 us in a one-CPU guest).
+        self._frame_channel: str | int = (channel if self.suffix == ".log"
+                                          else channel_number(channel))
         self.frames = 0
 
     def write(self, msg: can.Message) -> None:
