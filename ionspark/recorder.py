@@ -208,15 +208,6 @@ class RecorderNode(NodeBase):
         self.late_frames += 1
         self.late_by_message[message] = self.late_by_message.get(message, 0) + 1
 
-    @staticmethod
-    def _reference(cycle: int, commands: list[tuple[int, dict]]) -> tuple[float, int]:
-        """The commanded reference and switch at ``cycle`` (``commands`` by FromCycle)."""
-        ref, on = math.nan, 0
-        for from_cycle, s in commands:
-            if from_cycle <= cycle:
-                ref, on = s["PppReference"], int(s["ClosedLoopEnable"])
-        return ref, on
-
     def _close_through(self, last: int | None) -> None:
         """Write the rows of every cycle up to ``last`` (None: all), in (cycle,
         cylinder) order; from then on they are closed."""
@@ -227,7 +218,7 @@ class RecorderNode(NodeBase):
             commands = sorted(self.commands, key=lambda c: c[0])
             for cycle in cycles:
                 rows = self.open_rows.pop(cycle)
-                ref = self._reference(cycle, commands)[0]
+                ref = commanded_at(cycle, commands)[0]
                 for cylinder in sorted(rows):
                     self._write_row(rows[cylinder], ref)
         if last is None:
@@ -285,6 +276,17 @@ def _differs(a: dict, b: dict) -> bool:
     """Two TestCellCommands command different things (their E2E counter and CRC,
     which every frame changes, and their FromCycle aside)."""
     return any(a[k] != b[k] for k in a if k not in ("Crc", "AliveCounter", "FromCycle"))
+
+
+def commanded_at(cycle: int, commands: list[tuple[int, dict]]) -> tuple[float, int]:
+    """The PPP reference and controller switch the test cell commanded for ``cycle``
+    (NaN, 0: none heard); ``commands``: (FromCycle, TestCellCommand signals), sorted
+    by FromCycle (of a tie, the last heard wins)."""
+    ref, on = math.nan, 0
+    for from_cycle, s in commands:
+        if from_cycle <= cycle:
+            ref, on = s["PppReference"], int(s["ClosedLoopEnable"])
+    return ref, on
 
 
 def row_fields(name: str, s: dict, row: dict) -> dict:

@@ -13,6 +13,7 @@ import pytest
 from dbc import Checker, Encoder, extend_from_cycle, extend_next_cycle
 from ecu.config import EcuConfig
 from ecu.node import EcuNode
+from ionspark.recorder import commanded_at
 from ionspark.testcell import CellState, Step, TestCellNode
 from plant.node import PlantNode, PlantNodeConfig
 
@@ -276,5 +277,5 @@ def test_the_recorder_logs_changes_not_repeats():
                                                     "PppReference": ref}), 0.0)
     assert [(c, s["PppReference"]) for c, s in rec.commands] == [(0, 16.0), (100, 19.0),
                                                                  (200, 16.0)]
-    assert [rec._reference(k, rec.commands)[0] for k in (99, 100, 199, 250)] == [
+    assert [commanded_at(k, rec.commands)[0] for k in (99, 100, 199, 250)] == [
         16.0, 19.0, 19.0, 16.0]

@@ -24,7 +24,7 @@ from dbc import FaultCounters, bus_load, extend_cycle, extend_from_cycle, load_c
 from dbc.busload import frame_seconds
 from dbc.e2e import Checker
 from dbc.peers import dead_after_s, heartbeat_period_s
-from ionspark.recorder import row_fields
+from ionspark.recorder import commanded_at, row_fields
 
 #: Cycles of each cylinder kept open for late frames (the recorder keeps 64; a live
 #: view only needs the newest few).
@@ -229,12 +229,7 @@ class MonitorState:
     def reference(self, cycle: int, commands: list | None = None) -> float:
         """The PPP reference the test cell commanded for ``cycle`` (NaN: none heard);
         ``commands``: :attr:`commands` sorted by their FromCycle, if the caller has them."""
-        ref = math.nan
-        for from_cycle, what in commands or sorted(self.commands, key=lambda c: c[0]):
-            if from_cycle > cycle:
-                break
-            ref = what["PppReference"]
-        return ref
+        return commanded_at(cycle, commands or sorted(self.commands, key=lambda c: c[0]))[0]
 
     def _shown(self, row: dict) -> dict:
         out = {k: v for k, v in row.items() if not k.startswith("_")}
